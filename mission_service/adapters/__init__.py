@@ -1,0 +1,1 @@
+"""Thin I/O adapters (files, MAVLink, Zenoh). The core never imports from here."""

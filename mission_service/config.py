@@ -1,0 +1,199 @@
+"""The service configuration: one frozen pydantic model per TOML section.
+
+Defaults are the thesis's Table 3.1 and section 6.2 (gamma = 0.001). Unknown keys are errors.
+``MISSION_<SECTION>__<KEY>`` in the environment overrides a key (its value parsed as TOML, so
+``MISSION_MISSION__SPEED_M_S=5`` is the float 5 and ``MISSION_MISSION__START='[1, 2]'`` a list).
+Relative paths resolve against the folder of the config file.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tomllib
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from mission_service.errors import InputError
+from mission_service.types import GRAVITY_M_S2
+
+ENV_PREFIX = "MISSION_"
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=False)
+
+
+class VehicleConfig(_Section):
+    """``[vehicle]``: identity and the thrust that hovers."""
+
+    id: str = Field(default="uav1", pattern=r"^[A-Za-z0-9_.-]{1,64}$")
+    hover_thrust: float = Field(default=0.5, gt=0.0, lt=1.0)
+    """Normalised thrust (0..1) that holds the vehicle in hover."""
+
+
+class MissionConfig(_Section):
+    """``[mission]``: where to fly and how."""
+
+    terrain: Path | None = None
+    obstacles: Path | None = None
+    planner: Literal["grid", "visibility"] = "grid"
+    start: tuple[float, float] = (5.0, 5.0)
+    goal: tuple[float, float] = (45.0, 45.0)
+    home: tuple[float, float] | None = None
+    """World (x, y) of the autopilot's local origin; default: the start."""
+    alpha: float = Field(default=2.0, ge=0.0)
+    speed_m_s: float = Field(default=2.0, gt=0.0, le=15.0)
+    clearance_m: float = Field(default=2.0, ge=0.0)
+    threat_margin_m: float = Field(default=1.0, ge=0.0)
+    yaw_deg: float | None = None
+    """Fixed yaw (ENU, degrees from east, counter-clockwise); default keeps the take-off heading."""
+    hold_s: float = Field(default=2.0, ge=0.0)
+    """How long to hover at the goal before landing."""
+
+    @property
+    def home_xy(self) -> tuple[float, float]:
+        """The world point of the autopilot's local origin."""
+        return self.home if self.home is not None else self.start
+
+
+class MpcConfig(_Section):
+    """``[mpc]``: the tracker (Table 3.1 bounds; eq. 3.1-3.7)."""
+
+    rate_hz: float = Field(default=50.0, gt=0.0, le=1000.0)
+    dt: float = Field(default=0.1, gt=0.0, le=1.0)
+    horizon: int = Field(default=5, ge=1, le=100)
+    gamma: float = Field(default=0.001, gt=0.0)
+    cost: Literal["tracking", "thesis"] = "tracking"
+    """``tracking`` (default, stable) or ``thesis`` (eq. 3.1 as printed; see core.mpc)."""
+    jerk_max: float = Field(default=70.0, gt=0.0)
+    acc_max: float = Field(default=20.0, gt=0.0)
+    f_min: float = Field(default=5.0, gt=0.0)
+    f_max: float | None = Field(default=None, gt=0.0)
+    """Max mass-normalised thrust, m/s^2; default g / hover_thrust (full thrust)."""
+    omega_max: float = Field(default=20.0, gt=0.0)
+
+
+class MavlinkConfig(_Section):
+    """``[mavlink]``: the autopilot link."""
+
+    url: str = "udpin:127.0.0.1:14540"
+    system_id: int = Field(default=1, ge=1, le=255)
+    component_id: int = Field(default=191, ge=1, le=255)
+    autopilot: Literal["px4", "ardupilot"] = "px4"
+    connect_timeout_s: float = Field(default=30.0, gt=0.0)
+
+
+class ZenohConfig(_Section):
+    """``[zenoh]``: the threat and telemetry bus. Loopback only unless the operator widens it."""
+
+    mode: Literal["peer", "client"] = "peer"
+    listen: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
+    connect: tuple[str, ...] = ()
+    prefix: str = Field(default="fleet", pattern=r"^[A-Za-z0-9_.\-/]{1,128}$")
+    max_radius_m: float = Field(default=100.0, gt=0.0)
+
+
+class Config(_Section):
+    """The whole configuration file."""
+
+    vehicle: VehicleConfig = VehicleConfig()
+    mission: MissionConfig = MissionConfig()
+    mpc: MpcConfig = MpcConfig()
+    mavlink: MavlinkConfig = MavlinkConfig()
+    zenoh: ZenohConfig = ZenohConfig()
+
+    @model_validator(mode="after")
+    def _check_thrust(self) -> Config:
+        f_max = self.f_max_m_s2
+        if not self.mpc.f_min < GRAVITY_M_S2 < f_max:
+            raise ValueError(
+                f"mpc: need f_min < g < f_max to hover, got f_min={self.mpc.f_min}, f_max={f_max}"
+            )
+        return self
+
+    @property
+    def f_max_m_s2(self) -> float:
+        """``f_max``: the configured value, else g / hover_thrust (full normalised thrust)."""
+        if self.mpc.f_max is not None:
+            return self.mpc.f_max
+        return GRAVITY_M_S2 / self.vehicle.hover_thrust
+
+
+def _format_error(err: ValidationError, source: str) -> str:
+    first = err.errors()[0]
+    loc = ".".join(str(p) for p in first["loc"]) or "(top level)"
+    msg = first["msg"]
+    if first["type"] == "extra_forbidden":
+        msg = "unknown key"
+    return f"{source}: {loc}: {msg}"
+
+
+def _apply_env(data: dict[str, Any], environ: Mapping[str, str]) -> dict[str, Any]:
+    out = {k: dict(v) if isinstance(v, dict) else v for k, v in data.items()}
+    for name, raw in environ.items():
+        if not name.startswith(ENV_PREFIX) or "__" not in name:
+            continue
+        section, _, key = name[len(ENV_PREFIX) :].partition("__")
+        section, key = section.lower(), key.lower()
+        try:
+            value: Any = tomllib.loads(f"v = {raw}")["v"]
+        except tomllib.TOMLDecodeError:
+            value = raw
+        target = out.setdefault(section, {})
+        if not isinstance(target, dict):
+            raise InputError(f"environment {name}: [{section}] is not a section")
+        target[key] = value
+    return out
+
+
+def _resolve_paths(data: dict[str, Any], base: Path) -> dict[str, Any]:
+    mission = data.get("mission")
+    if isinstance(mission, dict):
+        for key in ("terrain", "obstacles"):
+            value = mission.get(key)
+            if isinstance(value, str) and value and not Path(value).is_absolute():
+                mission[key] = str((base / value).resolve())
+    return data
+
+
+def config_from_mapping(
+    data: Mapping[str, Any],
+    *,
+    base_dir: Path | None = None,
+    environ: Mapping[str, str] | None = None,
+    source: str = "config",
+) -> Config:
+    """Validate a parsed TOML mapping (after env overrides and path resolution)."""
+    merged = _apply_env(dict(data), environ if environ is not None else {})
+    if base_dir is not None:
+        merged = _resolve_paths(merged, base_dir)
+    try:
+        cfg = Config.model_validate(merged)
+    except ValidationError as err:
+        raise InputError(_format_error(err, source)) from None
+    for name, value in (("mission.start", cfg.mission.start), ("mission.goal", cfg.mission.goal)):
+        if not all(math.isfinite(v) for v in value):
+            raise InputError(f"{source}: {name}: must be finite")
+    return cfg
+
+
+def load_config(path: Path, environ: Mapping[str, str] | None = None) -> Config:
+    """Read, override from the environment (default ``os.environ``) and validate a TOML file."""
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as err:
+        raise InputError(f"{path}: cannot read config: {err.strerror}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise InputError(f"{path}: not valid TOML: {err}") from None
+    return config_from_mapping(
+        data,
+        base_dir=path.resolve().parent,
+        environ=os.environ if environ is None else environ,
+        source=str(path),
+    )

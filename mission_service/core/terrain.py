@@ -1,0 +1,157 @@
+"""The terrain value type: a height grid with cell sizes and a validity mask.
+
+Cell ``(ix, iy)`` has its centre at ``x = origin_x_m + ix * dx_m``, ``y = origin_y_m + iy * dy_m``
+(world ENU; the loaders put the origin at the centre of the south-west cell, so both offsets are 0
+for every terrain the project loads). Row 0 of ``heights_m`` is the south edge; it is indexed
+``[iy, ix]``. Between cell centres the height is the bilinear interpolation of the four cells
+around the point.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from mission_service.errors import InputError
+from mission_service.types import FloatArray
+
+
+@dataclass(frozen=True, eq=False)
+class Terrain:
+    """A height grid, metres above the terrain's datum.
+
+    ``heights_m`` holds NaN where there is no data; ``valid`` is its mask. No-data cells are
+    impassable for the planners; for interpolation they take the highest valid height, so that
+    every floor derived from :meth:`height_at` is conservative next to a hole.
+    """
+
+    heights_m: FloatArray
+    dx_m: float
+    dy_m: float
+    origin_x_m: float = 0.0
+    origin_y_m: float = 0.0
+    valid: NDArray[np.bool_] = field(init=False)
+    _filled_m: FloatArray = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        heights = np.asarray(self.heights_m, dtype=np.float64)
+        if heights.ndim != 2 or heights.shape[0] < 2 or heights.shape[1] < 2:
+            raise InputError(f"terrain must be a 2-D grid of at least 2 x 2, got {heights.shape}")
+        if not (np.isfinite(self.dx_m) and np.isfinite(self.dy_m)):
+            raise InputError("terrain cell size must be finite")
+        if self.dx_m <= 0 or self.dy_m <= 0:
+            raise InputError(
+                f"terrain cell size must be positive, got dx={self.dx_m}, dy={self.dy_m}"
+            )
+        heights = np.where(np.isfinite(heights), heights, np.nan)
+        valid = np.isfinite(heights)
+        if not valid.any():
+            raise InputError("terrain has no valid height (all no-data)")
+        heights.setflags(write=False)
+        valid.setflags(write=False)
+        filled = np.where(valid, heights, np.nanmax(heights))
+        filled.setflags(write=False)
+        object.__setattr__(self, "heights_m", heights)
+        object.__setattr__(self, "valid", valid)
+        object.__setattr__(self, "_filled_m", filled)
+
+    @property
+    def nx(self) -> int:
+        """Number of cells along x (columns)."""
+        return int(self.heights_m.shape[1])
+
+    @property
+    def ny(self) -> int:
+        """Number of cells along y (rows)."""
+        return int(self.heights_m.shape[0])
+
+    @property
+    def min_height_m(self) -> float:
+        """The lowest valid height: the datum of relative heights ``h``."""
+        return float(np.nanmin(self.heights_m))
+
+    @property
+    def max_height_m(self) -> float:
+        """The highest valid height."""
+        return float(np.nanmax(self.heights_m))
+
+    @property
+    def extent_m(self) -> tuple[float, float, float, float]:
+        """``(xmin, xmax, ymin, ymax)`` of the cell centres."""
+        return (
+            self.origin_x_m,
+            self.origin_x_m + (self.nx - 1) * self.dx_m,
+            self.origin_y_m,
+            self.origin_y_m + (self.ny - 1) * self.dy_m,
+        )
+
+    def relative_heights_m(self) -> FloatArray:
+        """``h = height - min valid height`` for every cell (NaN where invalid)."""
+        return self.heights_m - self.min_height_m
+
+    def contains(self, x_m: ArrayLike, y_m: ArrayLike) -> NDArray[np.bool_]:
+        """True where ``(x, y)`` lies within the cell centres' rectangle (edges included)."""
+        xmin, xmax, ymin, ymax = self.extent_m
+        x = np.asarray(x_m, dtype=np.float64)
+        y = np.asarray(y_m, dtype=np.float64)
+        return np.asarray((x >= xmin) & (x <= xmax) & (y >= ymin) & (y <= ymax))
+
+    def cell_of(self, x_m: ArrayLike, y_m: ArrayLike) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+        """The nearest cell centre ``(ix, iy)`` of each point, clamped to the grid."""
+        fx = (np.asarray(x_m, dtype=np.float64) - self.origin_x_m) / self.dx_m
+        fy = (np.asarray(y_m, dtype=np.float64) - self.origin_y_m) / self.dy_m
+        ix = np.clip(np.rint(fx), 0, self.nx - 1).astype(np.int64)
+        iy = np.clip(np.rint(fy), 0, self.ny - 1).astype(np.int64)
+        return ix, iy
+
+    def cell_centre_m(self, ix: ArrayLike, iy: ArrayLike) -> tuple[FloatArray, FloatArray]:
+        """World ``(x, y)`` of cell centres."""
+        x = self.origin_x_m + np.asarray(ix, dtype=np.float64) * self.dx_m
+        y = self.origin_y_m + np.asarray(iy, dtype=np.float64) * self.dy_m
+        return x, y
+
+    def height_at(self, x_m: ArrayLike, y_m: ArrayLike) -> FloatArray:
+        """Bilinear height at world points (vectorised; points outside are clamped to the edge).
+
+        ``H(x, y) = (1-u)(1-v) h00 + u(1-v) h10 + (1-u) v h01 + u v h11`` with ``u, v`` the
+        fractional cell coordinates of the point.
+        """
+        fx = np.clip((np.asarray(x_m, dtype=np.float64) - self.origin_x_m) / self.dx_m, 0, None)
+        fy = np.clip((np.asarray(y_m, dtype=np.float64) - self.origin_y_m) / self.dy_m, 0, None)
+        fx = np.minimum(fx, self.nx - 1)
+        fy = np.minimum(fy, self.ny - 1)
+        ix0 = np.minimum(np.floor(fx).astype(np.int64), self.nx - 2)
+        iy0 = np.minimum(np.floor(fy).astype(np.int64), self.ny - 2)
+        u = fx - ix0
+        v = fy - iy0
+        h = self._filled_m
+        h00 = h[iy0, ix0]
+        h10 = h[iy0, ix0 + 1]
+        h01 = h[iy0 + 1, ix0]
+        h11 = h[iy0 + 1, ix0 + 1]
+        out = (1 - u) * (1 - v) * h00 + u * (1 - v) * h10 + (1 - u) * v * h01 + u * v * h11
+        return np.asarray(out, dtype=np.float64)
+
+    def max_height_within(self, x_m: ArrayLike, y_m: ArrayLike, radius_m: float) -> FloatArray:
+        """An upper bound of the bilinear height over the square of half-side ``radius_m``.
+
+        A bilinear patch takes its maximum at a corner, so the maximum over the square is at most
+        the highest cell value among the cells the square touches.
+        """
+        x = np.atleast_1d(np.asarray(x_m, dtype=np.float64))
+        y = np.atleast_1d(np.asarray(y_m, dtype=np.float64))
+        r = max(float(radius_m), 0.0)
+        ix_lo = np.clip(np.floor((x - r - self.origin_x_m) / self.dx_m), 0, self.nx - 1)
+        ix_hi = np.clip(np.ceil((x + r - self.origin_x_m) / self.dx_m), 0, self.nx - 1)
+        iy_lo = np.clip(np.floor((y - r - self.origin_y_m) / self.dy_m), 0, self.ny - 1)
+        iy_hi = np.clip(np.ceil((y + r - self.origin_y_m) / self.dy_m), 0, self.ny - 1)
+        out = np.empty(x.shape, dtype=np.float64)
+        h = self._filled_m
+        for k in range(x.size):
+            out.flat[k] = h[
+                int(iy_lo.flat[k]) : int(iy_hi.flat[k]) + 1,
+                int(ix_lo.flat[k]) : int(ix_hi.flat[k]) + 1,
+            ].max()
+        return out.reshape(np.shape(np.asarray(x_m)))

@@ -1,0 +1,98 @@
+"""Frozen value types shared by the core and the adapters.
+
+Frames: world ENU (x east, y north, z up, metres); body FLU (x forward, y left, z up).
+Quaternions are ``(w, x, y, z)`` and rotate body vectors into the world frame. NED/FRD exist
+only in :mod:`mission_service.adapters.frames` (the MAVLink side).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+GRAVITY_M_S2 = 9.80665
+"""Standard gravity, used everywhere g appears (eq. 2.3, 2.5, 3.6)."""
+
+
+@dataclass(frozen=True)
+class NoFlyZone:
+    """A threat disk: every node whose horizontal distance to (x, y) is below radius is removed."""
+
+    x_m: float
+    y_m: float
+    radius_m: float
+
+
+@dataclass(frozen=True)
+class Block:
+    """An axis-aligned cuboid building (rotorpy world ``extents``), standing on the ground."""
+
+    xmin_m: float
+    xmax_m: float
+    ymin_m: float
+    ymax_m: float
+    zmin_m: float
+    zmax_m: float
+
+
+@dataclass(frozen=True, eq=False)
+class PlannedPath:
+    """A planner's answer.
+
+    ``waypoints_m`` is ``(N, 3)`` world ENU; for the grid planner z = terrain + clearance and
+    ``nodes`` holds the ``(ix, iy)`` of every path node, for the visibility planner z is the node's
+    own height and ``nodes`` is None. ``cost`` is the sum of C_ij (eq. 6.3 / 5.13) along the path.
+    """
+
+    planner: str
+    alpha: float
+    cost: float
+    length_m: float
+    waypoints_m: FloatArray
+    nodes: IntArray | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class VehicleState:
+    """The vehicle as the service sees it, world ENU / body FLU."""
+
+    t_s: float
+    position_m: FloatArray
+    velocity_m_s: FloatArray
+    attitude_q: FloatArray = field(default_factory=lambda: np.array([1.0, 0.0, 0.0, 0.0]))
+    body_rates_rad_s: FloatArray = field(default_factory=lambda: np.zeros(3))
+
+
+@dataclass(frozen=True, eq=False)
+class ReferenceWindow:
+    """The reference over the MPC horizon: rows k = 0..Np at t0 + k*dt, world ENU.
+
+    ``floor_z_m`` is the lowest z the vehicle may take at each row (terrain + clearance,
+    max-filtered over the tracking bound, eq. 3.7).
+    """
+
+    t0_s: float
+    dt_s: float
+    position_m: FloatArray
+    velocity_m_s: FloatArray
+    acceleration_m_s2: FloatArray
+    floor_z_m: FloatArray
+
+
+@dataclass(frozen=True, eq=False)
+class AttitudeRateSetpoint:
+    """Output of the setpoint conversion (eq. 2.3-2.5), internal frames (ENU world, FLU body).
+
+    ``thrust_norm`` is the normalised collective thrust in [0, 1] (hover at ``hover_thrust``);
+    ``attitude_q`` is the desired attitude, ``body_rates_rad_s`` the commanded FLU body rates.
+    """
+
+    thrust_norm: float
+    attitude_q: FloatArray
+    body_rates_rad_s: FloatArray
+    thrust_m_s2: float
