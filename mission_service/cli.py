@@ -1,0 +1,222 @@
+"""The ``mission-service`` command line: parse, build adapters, call; no logic of its own.
+
+Exit status: 0 success, 2 bad input (one line on stderr naming it), 3 a mission that ended
+otherwise (autopilot failsafe, pilot takeover, link lost).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any, NoReturn
+
+from mission_service.errors import InputError
+
+EXIT_INPUT = 2
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse that reports a usage error on one line and exits 2."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(EXIT_INPUT, f"{self.prog}: {message}\n")
+
+
+def _floats(text: str, n_min: int, n_max: int, what: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise InputError(f"{what}: '{text}' is not comma-separated numbers") from None
+    if not n_min <= len(values) <= n_max:
+        raise InputError(f"{what}: expected {n_min}..{n_max} numbers, got '{text}'")
+    if not all(abs(v) < float("inf") for v in values):
+        raise InputError(f"{what}: '{text}' has a non-finite number")
+    return values
+
+
+def _plan_document(path: Any, plan_ms: float) -> dict[str, Any]:
+    doc: dict[str, Any] = {
+        "planner": path.planner,
+        "alpha": path.alpha,
+        "cost": path.cost,
+        "length_m": path.length_m,
+        "plan_ms": plan_ms,
+        "waypoints": path.waypoints_m.tolist(),
+    }
+    if path.nodes is not None:
+        doc["nodes"] = path.nodes.tolist()
+    return doc
+
+
+def _cmd_plan(args: argparse.Namespace) -> int:
+    from mission_service.adapters.terrain_files import load_terrain
+    from mission_service.adapters.world_files import load_world
+    from mission_service.types import NoFlyZone
+
+    alphas = _floats(args.alpha, 1, 16, "--alpha")
+    if any(a < 0 for a in alphas):
+        raise InputError("--alpha: must be >= 0")
+    blocks = load_world(Path(args.obstacles)).blocks if args.obstacles else ()
+    zones = [NoFlyZone(*_floats(z, 3, 3, "--no-fly")) for z in args.no_fly]
+    if any(z.radius_m <= 0 for z in zones):
+        raise InputError("--no-fly: radius must be positive")
+    plans: list[tuple[Any, float]] = []
+    terrain = None
+    if args.planner == "visibility":
+        from mission_service.core.visibility import plan_visibility
+
+        start = _floats(args.start, 2, 3, "--start")
+        goal = _floats(args.goal, 2, 3, "--goal")
+        s3 = (start[0], start[1], start[2] if len(start) > 2 else 0.0)
+        g3 = (goal[0], goal[1], goal[2] if len(goal) > 2 else 0.0)
+        for alpha in alphas:
+            t0 = time.perf_counter()
+            path = plan_visibility(s3, g3, blocks, alpha)
+            plans.append((path, (time.perf_counter() - t0) * 1e3))
+    else:
+        from mission_service.core.grid_planner import GridPlanner
+
+        if not args.terrain:
+            raise InputError("--terrain: required by the grid planner")
+        terrain = load_terrain(Path(args.terrain), dx_m=args.dx, dy_m=args.dy)
+        sx, sy = _floats(args.start, 2, 2, "--start")
+        gx, gy = _floats(args.goal, 2, 2, "--goal")
+        for alpha in alphas:
+            planner = GridPlanner(terrain, alpha, blocks)
+            t0 = time.perf_counter()
+            path = planner.plan(
+                (sx, sy), (gx, gy), no_fly=zones, clearance_m=args.clearance_m, snap="exact"
+            )
+            plans.append((path, (time.perf_counter() - t0) * 1e3))
+    docs = [_plan_document(p, ms) for p, ms in plans]
+    doc = dict(docs[0])
+    if len(docs) > 1:
+        doc["alternatives"] = docs[1:]
+    if args.json == "-":
+        print(json.dumps(doc))
+    elif args.json:
+        Path(args.json).write_text(json.dumps(doc, indent=1) + "\n", encoding="utf-8")
+    if args.png:
+        from mission_service.plots import plot_plans_top
+
+        plot_plans_top(Path(args.png), terrain, [p for p, _ in plans], zones, blocks)
+    if not args.json:
+        for p, ms in plans:
+            print(
+                f"{p.planner} alpha={p.alpha:g}: cost {p.cost:.3f}, length {p.length_m:.2f} m, "
+                f"{len(p.waypoints_m)} waypoints, plan {ms:.2f} ms"
+            )
+    return 0
+
+
+def _cmd_terrain_generate(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from mission_service.core.terrain_gen import fractal_terrain
+
+    if args.size < 2:
+        raise InputError("--size: must be at least 2")
+    if args.cell_m <= 0:
+        raise InputError("--cell-m: must be positive")
+    terrain = fractal_terrain(args.size, args.seed, cell_m=args.cell_m, relief_m=args.relief_m)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if out.suffix.lower() != ".npz":
+        raise InputError(f"--out: '{out}' must end in .npz")
+    np.savez_compressed(out, elevation=terrain.heights_m, dx=terrain.dx_m, dy=terrain.dy_m)
+    print(f"wrote {out}: {args.size} x {args.size} cells of {args.cell_m} m, seed {args.seed}")
+    return 0
+
+
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    from mission_service.adapters.flight_log import FlightLogWriter, write_summary
+    from mission_service.config import load_config
+    from mission_service.simulate import run_offline
+
+    cfg = load_config(Path(args.config))
+    result = run_offline(cfg, model=args.model)
+    log_path = Path(args.log)
+    with FlightLogWriter(log_path) as log:
+        log.write_all(result.rows)
+    write_summary(Path(args.summary), result.summary)
+    s = result.summary
+    print(
+        f"simulate ({args.model}): goal reached {s['reached_goal']}, max error "
+        f"{s['max_error_m']:.3f} m, rms {s['rms_error_m']:.3f} m, path deviation "
+        f"{s['max_path_deviation_m']:.3f} m, violations {s['constraint_violations']}, "
+        f"mpc step median {s['mpc_step_us']['median']:.0f} us -> {log_path}"
+    )
+    return 0
+
+
+def _cmd_report(args: argparse.Namespace) -> int:
+    from mission_service.report import write_report
+
+    written = write_report(Path(args.log), Path(args.out))
+    for p in written:
+        print(p)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The whole command tree."""
+    parser = _Parser(prog="mission-service", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    p = sub.add_parser("plan", help="plan a path and print/write it")
+    p.add_argument("--terrain")
+    p.add_argument("--start", required=True, help="X,Y (visibility: X,Y[,Z])")
+    p.add_argument("--goal", required=True, help="X,Y (visibility: X,Y[,Z])")
+    p.add_argument("--alpha", default="2", help="A or a list A1,A2,... (one path each)")
+    p.add_argument("--clearance-m", type=float, default=2.0)
+    p.add_argument("--no-fly", action="append", default=[], metavar="X,Y,R")
+    p.add_argument("--obstacles", help="rotorpy world JSON")
+    p.add_argument("--planner", choices=("grid", "visibility"), default="grid")
+    p.add_argument("--dx", type=float)
+    p.add_argument("--dy", type=float)
+    p.add_argument("--json", help="OUT file or - for stdout")
+    p.add_argument("--png", help="top view with contours and the path(s)")
+    p.set_defaults(func=_cmd_plan)
+
+    t = sub.add_parser("terrain", help="terrain tools")
+    tsub = t.add_subparsers(dest="terrain_command", required=True, parser_class=_Parser)
+    g = tsub.add_parser("generate", help="a seeded fractal terrain (.npz)")
+    g.add_argument("--size", type=int, required=True)
+    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--out", required=True)
+    g.add_argument("--cell-m", type=float, default=1.0)
+    g.add_argument("--relief-m", type=float, default=10.0)
+    g.set_defaults(func=_cmd_terrain_generate)
+
+    s = sub.add_parser("simulate", help="the mission offline, no network")
+    s.add_argument("--config", required=True)
+    s.add_argument("--model", choices=("ideal", "rigid"), default="ideal")
+    s.add_argument("--log", default="out/sim/flight.csv")
+    s.add_argument("--summary", default="out/sim/summary.json")
+    s.set_defaults(func=_cmd_simulate)
+
+    r = sub.add_parser("report", help="plots of a flight log")
+    r.add_argument("log")
+    r.add_argument("--out", default="out/report")
+    r.set_defaults(func=_cmd_report)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Console-script entry point."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        code: int = args.func(args)
+    except InputError as err:
+        print(f"mission-service: {err}", file=sys.stderr)
+        return EXIT_INPUT
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())
