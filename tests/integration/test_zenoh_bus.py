@@ -1,0 +1,430 @@
+"""The Zenoh bus against real Zenoh sessions: peer mode, multicast scouting off, loopback TCP."""
+
+from __future__ import annotations
+
+import json
+import math
+import socket
+import threading
+import time
+from collections.abc import Callable, Iterator, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import zenoh
+
+from mission_service.adapters.zenoh_bus import (
+    ThreatEvent,
+    ThreatInbox,
+    ZenohBus,
+    is_loopback_endpoint,
+    publish_threat,
+    remove_threat,
+    zenoh_config,
+)
+from mission_service.config import ZenohConfig
+from mission_service.core.threats import MAX_PAYLOAD_BYTES, Threat, parse_threat
+from mission_service.errors import InputError
+
+pytestmark = pytest.mark.timeout(60)
+
+PREFIX = "itest"
+VEHICLE = "uav7"
+STATUS = {"phase": "track", "replans": 2, "position": [1.0, 2.0, 3.0]}
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _wait_for(predicate: Callable[[], bool], timeout_s: float = 5.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.002)
+    return predicate()
+
+
+def _matched_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+    pub = session.declare_publisher(key)
+
+    def matching() -> bool:
+        status: Any = pub.matching_status  # the stub says bool; it is a MatchingStatus
+        return bool(status.matching)
+
+    assert _wait_for(matching), f"no subscriber for {key}"
+    return pub
+
+
+class _Drainer:
+    """Drains a bus until an event for ``key`` shows up (the service's loop, in miniature)."""
+
+    def __init__(self, bus: ZenohBus) -> None:
+        self.bus = bus
+        self.seen: list[ThreatEvent] = []
+
+    def until(self, key: str, timeout_s: float = 5.0) -> ThreatEvent:
+        def found() -> bool:
+            self.seen.extend(self.bus.drain_threat_events())
+            return any(e.key == key for e in self.seen)
+
+        assert _wait_for(found, timeout_s), f"nothing on {key}"
+        return [e for e in self.seen if e.key == key][-1]
+
+
+@pytest.fixture
+def cfg() -> ZenohConfig:
+    return ZenohConfig(listen=(f"tcp/127.0.0.1:{_free_port()}",), prefix=PREFIX)
+
+
+@pytest.fixture
+def bus(cfg: ZenohConfig) -> Iterator[ZenohBus]:
+    with ZenohBus(cfg, VEHICLE, lambda: STATUS) as b:
+        yield b
+
+
+@pytest.fixture
+def peer(cfg: ZenohConfig, bus: ZenohBus) -> Iterator[zenoh.Session]:
+    """A second session connected to the bus's endpoint."""
+    with zenoh.open(zenoh_config("peer", (), cfg.listen)) as session:
+        yield session
+
+
+# --- config ---------------------------------------------------------------------------------
+
+
+def test_config_is_peer_without_multicast_and_listens_on_loopback() -> None:
+    conf = zenoh_config("peer", ["tcp/127.0.0.1:7999"], ["tcp/127.0.0.1:7998"])
+    assert json.loads(conf.get_json("mode")) == "peer"
+    assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
+    assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7999"]
+    assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7998"]
+    default = zenoh_config()
+    assert json.loads(default.get_json("listen/endpoints")) == ["tcp/127.0.0.1:0"]
+
+
+@pytest.mark.parametrize(
+    ("endpoint", "loopback"),
+    [
+        ("tcp/127.0.0.1:7447", True),
+        ("udp/127.3.2.1:7447", True),
+        ("tcp/[::1]:7447", True),
+        ("tcp/127.0.0.1:7447#iface=lo", True),
+        ("unixsock-stream//tmp/zenoh.sock", True),
+        ("tcp/0.0.0.0:7447", False),
+        ("tcp/[::]:7447", False),
+        ("tcp/192.168.1.4:7447", False),
+        ("tcp/localhost:7447", False),  # a name may resolve anywhere
+    ],
+)
+def test_loopback_endpoints(endpoint: str, loopback: bool) -> None:
+    assert is_loopback_endpoint(endpoint) is loopback
+
+
+def test_non_loopback_listen_is_refused_unless_allowed() -> None:
+    with pytest.raises(InputError, match=r"tcp/0\.0\.0\.0:7447.*not loopback"):
+        zenoh_config("peer", ["tcp/0.0.0.0:7447"])
+    conf = zenoh_config("peer", ["tcp/0.0.0.0:7447"], allow_non_loopback=True)
+    assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/0.0.0.0:7447"]
+    with pytest.raises(InputError, match="not loopback"):
+        ZenohBus(ZenohConfig(listen=("tcp/10.0.0.1:7447",)), VEHICLE, dict)
+    with pytest.raises(InputError, match="PROTO/HOST:PORT"):
+        zenoh_config("peer", [], ["127.0.0.1:7447"])
+
+
+def test_sample_json5_config_is_loopback_peer_without_multicast() -> None:
+    path = Path(__file__).resolve().parents[2] / "configs" / "zenoh-loopback.json5"
+    conf = zenoh.Config.from_file(str(path))
+    assert json.loads(conf.get_json("mode")) == "peer"
+    assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
+    listen = json.loads(conf.get_json("listen/endpoints"))
+    assert listen and all(is_loopback_endpoint(e) for e in listen)
+
+
+# --- the inbox (no network) -----------------------------------------------------------------
+
+
+def _event(key: str, payload: bytes = b"{}", t_s: float = 0.0) -> ThreatEvent:
+    return ThreatEvent(key, key.rsplit("/", 1)[-1], "put", payload, t_s, t_s)
+
+
+def test_inbox_keeps_the_newest_per_key_in_first_arrival_order() -> None:
+    inbox = ThreatInbox()
+    for i in range(5):
+        inbox.push(_event("p/threats/a", str(i).encode()))
+    inbox.push(_event("p/threats/b"))
+    inbox.push(_event("p/threats/a", b"last"))
+    assert [(e.key, e.payload) for e in inbox.drain()] == [
+        ("p/threats/a", b"last"),
+        ("p/threats/b", b"{}"),
+    ]
+    assert inbox.drain() == []
+    assert inbox.stats().coalesced == 5
+
+
+def test_inbox_drops_new_keys_beyond_its_cap_and_counts_them() -> None:
+    inbox = ThreatInbox(max_keys=3)
+    for key in "abcde":
+        inbox.push(_event(f"p/threats/{key}"))
+    inbox.push(_event("p/threats/a", b"newer"))  # a held key is still updated
+    assert [(e.threat_id, e.payload) for e in inbox.drain()] == [
+        ("a", b"newer"),
+        ("b", b"{}"),
+        ("c", b"{}"),
+    ]
+    assert inbox.stats().dropped == 2
+
+
+def test_inbox_is_thread_safe() -> None:
+    inbox = ThreatInbox(max_keys=10_000)
+    drained: list[ThreatEvent] = []
+
+    def pusher(k: int) -> None:
+        for i in range(2000):
+            inbox.push(_event(f"p/threats/k{k}-{i}"))
+
+    threads = [threading.Thread(target=pusher, args=(k,)) for k in range(4)]
+    for t in threads:
+        t.start()
+    while any(t.is_alive() for t in threads):
+        drained.extend(inbox.drain())
+    for t in threads:
+        t.join()
+    drained.extend(inbox.drain())
+    assert len(drained) + inbox.stats().dropped == 8000
+    assert len({e.key for e in drained}) == len(drained)
+
+
+# --- real sessions --------------------------------------------------------------------------
+
+
+def test_threat_put_and_delete_arrive_with_their_kind(bus: ZenohBus, peer: zenoh.Session) -> None:
+    key = f"{PREFIX}/threats/radar-1"
+    report = b'{"id": "radar-1", "x": 20, "y": 25, "radius_m": 8}'
+    pub = _matched_publisher(peer, key)
+    before_s = bus.clock()
+    pub.put(report)
+    drainer = _Drainer(bus)
+    got = drainer.until(key)
+    assert (got.kind, got.threat_id, got.payload) == ("put", "radar-1", report)
+    assert before_s <= got.received_s <= bus.clock()
+    assert abs(got.received_unix_s - time.time()) < 5.0
+    parsed = parse_threat(
+        got.threat_id,
+        got.payload,
+        received_s=got.received_s,
+        received_unix_s=got.received_unix_s,
+        extent=(0.0, 49.0, 0.0, 49.0),
+    )
+    assert parsed == Threat("radar-1", 20.0, 25.0, 8.0, None, got.received_s)
+
+    peer.delete(key)
+    drainer.seen.clear()
+    gone = drainer.until(key)
+    assert (gone.kind, gone.payload) == ("delete", b"")
+
+
+def test_huge_payload_is_cut_before_the_inbox(bus: ZenohBus, peer: zenoh.Session) -> None:
+    key = f"{PREFIX}/threats/big"
+    _matched_publisher(peer, key).put(b"x" * 1_000_000)
+    got = _Drainer(bus).until(key)
+    assert len(got.payload) == MAX_PAYLOAD_BYTES + 1  # still detectably too large
+
+
+def _query_status(peer: zenoh.Session) -> list[zenoh.Reply]:
+    key = f"{PREFIX}/vehicles/{VEHICLE}/status"
+    replies: list[zenoh.Reply] = []
+
+    def answered() -> bool:  # the first query may leave before the queryable is known
+        replies[:] = peer.get(key, timeout=1.0)
+        return bool(replies)
+
+    assert _wait_for(answered)
+    return replies
+
+
+def test_status_query_is_answered_with_the_providers_json(
+    bus: ZenohBus, peer: zenoh.Session
+) -> None:
+    replies = _query_status(peer)
+    assert len(replies) == 1 and replies[0].ok is not None
+    sample = replies[0].ok
+    assert str(sample.key_expr) == f"{PREFIX}/vehicles/{VEHICLE}/status"
+    assert str(sample.encoding) == "application/json"
+    assert json.loads(sample.payload.to_bytes()) == STATUS
+
+
+def test_status_provider_failure_is_an_error_reply(cfg: ZenohConfig) -> None:
+    def broken() -> Mapping[str, Any]:
+        raise RuntimeError("estimator not ready")
+
+    with ZenohBus(cfg, VEHICLE, broken), zenoh.open(zenoh_config("peer", (), cfg.listen)) as s:
+        replies = _query_status(s)
+    assert len(replies) == 1 and replies[0].err is not None
+    assert "estimator not ready" in replies[0].err.payload.to_string()
+
+
+def test_liveliness_token_is_visible_and_goes_with_close(
+    cfg: ZenohConfig, bus: ZenohBus, peer: zenoh.Session
+) -> None:
+    alive_key = f"{PREFIX}/vehicles/{VEHICLE}/alive"
+    changes: list[tuple[str, zenoh.SampleKind]] = []
+    peer.liveliness().declare_subscriber(
+        f"{PREFIX}/vehicles/*/alive",
+        lambda s: changes.append((str(s.key_expr), s.kind)),
+        history=True,
+    )
+    assert _wait_for(lambda: (alive_key, zenoh.SampleKind.PUT) in changes)
+    tokens = [str(r.ok.key_expr) for r in peer.liveliness().get(f"{PREFIX}/**") if r.ok]
+    assert tokens == [alive_key]
+    bus.close()
+    bus.close()  # idempotent
+    assert not bus.started
+    assert _wait_for(lambda: (alive_key, zenoh.SampleKind.DELETE) in changes)
+
+
+def test_state_plan_and_events_are_published_as_json(bus: ZenohBus, peer: zenoh.Session) -> None:
+    got: dict[str, Any] = {}
+    encodings: set[str] = set()
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        got[str(sample.key_expr).rsplit("/", 1)[-1]] = json.loads(sample.payload.to_bytes())
+        encodings.add(str(sample.encoding))
+
+    peer.declare_subscriber(f"{PREFIX}/vehicles/{VEHICLE}/*", on_sample)
+    state = {"t": 1.5, "position": np.array([1.0, 2.0, 3.5]), "solve_us": np.int64(420)}
+    plan = {"version": 3, "reason": "threat", "waypoints": [[0.0, 0.0, 2.0], [1.0, 1.0, 2.5]]}
+    event = {"event": "replan", "latency_ms": math.nan}
+
+    def publish_all() -> bool:  # the service republishes at 5 Hz / 1 Hz; this is its loop
+        bus.publish_state(state)
+        bus.publish_plan(plan)
+        bus.publish_event(event)
+        return len(got) == 3
+
+    assert _wait_for(publish_all)
+    assert got["state"] == {"t": 1.5, "position": [1.0, 2.0, 3.5], "solve_us": 420}
+    assert got["plan"] == plan
+    assert got["events"] == {"event": "replan", "latency_ms": None}  # NaN is not JSON
+    assert encodings == {"application/json"}
+
+
+def test_publishing_on_a_closed_bus_is_an_error(cfg: ZenohConfig) -> None:
+    bus = ZenohBus(cfg, VEHICLE, dict)
+    with pytest.raises(RuntimeError, match="not started"):
+        bus.publish_state({})
+    bus.close()  # closing a bus never started is fine
+
+
+# --- flood isolation ------------------------------------------------------------------------
+
+
+def test_flood_of_invalid_reports_does_not_delay_a_valid_one(
+    cfg: ZenohConfig, bus: ZenohBus
+) -> None:
+    flood_keys = [f"{PREFIX}/threats/flood-{k}" for k in range(10)]
+    valid_key = f"{PREFIX}/threats/real"
+    rate_hz, duration_s = 1000.0, 1.0
+    halfway = threading.Event()
+    sent = [0]
+    with (
+        zenoh.open(zenoh_config("peer", (), cfg.listen)) as flooder,
+        zenoh.open(zenoh_config("peer", (), cfg.listen)) as sender,
+    ):
+        pubs = [_matched_publisher(flooder, k) for k in flood_keys]
+        valid_pub = _matched_publisher(sender, valid_key)
+
+        def flood() -> None:
+            t0 = time.monotonic()
+            n = int(rate_hz * duration_s)
+            for i in range(n):
+                pubs[i % len(pubs)].put(b'{"id": "bogus", "x": "nan"' + bytes([i % 256]))
+                sent[0] = i + 1
+                if i == n // 2:
+                    halfway.set()
+                pause = t0 + (i + 1) / rate_hz - time.monotonic()  # pace to the rate
+                if pause > 0:
+                    time.sleep(pause)
+
+        thread = threading.Thread(target=flood)
+        thread.start()
+        try:
+            assert halfway.wait(10.0)
+            put_s = bus.clock()
+            valid_pub.put(b'{"id": "real", "x": 10, "y": 10}')
+            drained_s = arrived_s = math.nan
+            max_batch = 0
+            deadline_s = put_s + 5.0
+            while bus.clock() < deadline_s and math.isnan(drained_s):
+                batch = bus.drain_threat_events()  # the service drains once per 50 Hz tick
+                max_batch = max(max_batch, len(batch))
+                mine = [e for e in batch if e.key == valid_key]
+                if mine:
+                    drained_s, arrived_s = bus.clock(), mine[0].received_s
+                else:
+                    time.sleep(0.02)
+        finally:
+            thread.join()
+    latency_ms = (drained_s - put_s) * 1e3
+    print(
+        f"valid report in the inbox {(arrived_s - put_s) * 1e3:.2f} ms and drained "
+        f"{latency_ms:.1f} ms after its put, under {sent[0]} flood puts"
+    )
+    assert latency_ms < 100.0
+    assert bus.inbox_stats().coalesced > 0
+    assert max_batch <= len(flood_keys) + 1  # memory stays bounded by the keys, not the rate
+    assert sent[0] == int(rate_hz * duration_s)
+
+
+# --- the CLI helpers ------------------------------------------------------------------------
+
+
+def test_publish_and_remove_threat_end_to_end(cfg: ZenohConfig, bus: ZenohBus) -> None:
+    assert publish_threat(cfg, "cli-7", 12.5, 30.0, radius_m=6.0, ttl_s=20.0) is True
+    drainer = _Drainer(bus)
+    got = drainer.until(f"{PREFIX}/threats/cli-7")
+    parsed = parse_threat(
+        got.threat_id,
+        got.payload,
+        received_s=got.received_s,
+        received_unix_s=got.received_unix_s,
+        extent=(0.0, 49.0, 0.0, 49.0),
+        max_radius_m=cfg.max_radius_m,
+    )
+    assert parsed == Threat("cli-7", 12.5, 30.0, 6.0, got.received_s + 20.0, got.received_s)
+    assert remove_threat(cfg, "cli-7") is True
+    drainer.seen.clear()
+    assert drainer.until(f"{PREFIX}/threats/cli-7").kind == "delete"
+
+
+def test_publish_threat_without_a_service_reports_no_match() -> None:
+    cfg = ZenohConfig(listen=(f"tcp/127.0.0.1:{_free_port()}",), prefix=PREFIX)
+    t0 = time.monotonic()
+    assert publish_threat(cfg, "lonely", 1.0, 1.0, match_timeout_s=0.3) is False
+    assert 0.3 <= time.monotonic() - t0 < 5.0
+
+
+@pytest.mark.parametrize(
+    ("threat_id", "radius_m", "ttl_s", "reason"),
+    [
+        ("bad id", 5.0, None, "bad_key"),
+        ("ok", 0.0, None, "radius"),
+        ("ok", 101.0, None, "radius"),
+        ("ok", 5.0, -1.0, "ttl"),
+        ("ok", math.inf, None, "non_finite"),
+    ],
+)
+def test_publish_threat_refuses_bad_input_before_the_network(
+    threat_id: str, radius_m: float, ttl_s: float | None, reason: str
+) -> None:
+    cfg = ZenohConfig(listen=("tcp/127.0.0.1:9",), prefix=PREFIX)
+    with pytest.raises(InputError, match=reason):
+        publish_threat(cfg, threat_id, 1.0, 1.0, radius_m=radius_m, ttl_s=ttl_s)
+    if reason == "bad_key":
+        with pytest.raises(InputError, match=reason):
+            remove_threat(cfg, threat_id)
