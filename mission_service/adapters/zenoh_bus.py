@@ -130,7 +130,13 @@ class InboxStats:
 
 
 class ThreatInbox:
-    """A bounded, thread-safe map key -> newest event, in order of each key's first arrival."""
+    """A bounded, thread-safe map key -> newest event, in order of each key's first arrival.
+
+    Only the newest event of a key survives until the next drain: that is the key's current
+    statement (a PUT then a DELETE drains as the DELETE; a valid then an invalid report as the
+    invalid one, which the service rejects while keeping any zone it already holds for that id).
+    Isolation holds while the flooding keys number fewer than ``max_keys``.
+    """
 
     def __init__(self, max_keys: int = DEFAULT_MAX_KEYS) -> None:
         if max_keys < 1:

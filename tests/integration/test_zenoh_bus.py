@@ -428,3 +428,10 @@ def test_publish_threat_refuses_bad_input_before_the_network(
     if reason == "bad_key":
         with pytest.raises(InputError, match=reason):
             remove_threat(cfg, threat_id)
+
+
+def test_a_busy_listen_port_is_an_input_error(cfg: ZenohConfig, bus: ZenohBus) -> None:
+    second = ZenohBus(cfg, "uav8", dict)
+    with pytest.raises(InputError, match="cannot open session"):
+        second.start()
+    assert not second.started

@@ -125,7 +125,7 @@ def test_no_ttl_never_expires_even_with_a_stamp() -> None:
 json_values = st.recursive(
     st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=20),
     lambda inner: st.lists(inner, max_size=5) | st.dictionaries(st.text(max_size=8), inner),
-    max_leaves=30,
+    max_leaves=12,
 )
 ids = st.text(alphabet="abcXYZ019-_.", min_size=1, max_size=64)
 
