@@ -281,9 +281,8 @@ def test_rotation_helpers_agree_with_scipy() -> None:
 
 
 def test_matrix_to_quat_round_trips_including_half_turns() -> None:
-    q = np.vstack(
-        [_random_quats(500, 4), [[0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1], [0, 0.6, 0.8, 0]]]
-    )
+    half_turns = np.array([[0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1], [0, 0.6, 0.8, 0]], dtype=float)
+    q = np.vstack([_random_quats(500, 4), half_turns])
     back = rot.matrix_to_quat(rot.quat_to_matrix(q))
     assert np.all(back[:, 0] >= 0.0)
     np.testing.assert_allclose(np.abs(np.sum(back * q, axis=-1)), 1.0, atol=1e-12)

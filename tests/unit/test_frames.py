@@ -21,7 +21,8 @@ def _scipy(q: FloatArray) -> Rotation:
 
 def _random_quats(n: int) -> FloatArray:
     q = np.random.default_rng(RNG_SEED).normal(size=(n, 4))
-    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+    unit: FloatArray = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    return unit
 
 
 @pytest.mark.parametrize(
