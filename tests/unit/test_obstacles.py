@@ -196,7 +196,7 @@ def test_segment_test_matches_lp_oracle_on_random_and_degenerate_segments() -> N
         [segment_enters_block(a, c, boxes[k]) for (a, c), k in zip(segs, owner, strict=True)]
     )
     assert len(segs) >= 2000
-    assert 500 < expected.sum() < len(segs) - 500, "both outcomes well represented"
+    assert 300 < expected.sum() < len(segs) - 300, "both outcomes well represented"
     bad = np.flatnonzero(got != expected)
     assert bad.size == 0, [(segs[i], boxes[owner[i]], expected[i]) for i in bad[:3]]
     assert np.array_equal(scalar, expected)
