@@ -153,6 +153,50 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_run(args: argparse.Namespace) -> int:
+    import logging
+
+    from mission_service.config import load_config
+    from mission_service.mission_setup import load_mission
+    from mission_service.service import MissionService, install_signal_handlers
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
+    setup = load_mission(load_config(Path(args.config)))
+    service = MissionService(setup, Path(args.out), stay=args.stay, progress=print)
+    install_signal_handlers(service)
+    return service.run()
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from mission_service.demo import run_demo
+
+    return run_demo(Path(args.out))
+
+
+def _zenoh_section(config: str | None) -> Any:
+    from mission_service.config import Config, load_config
+
+    return (load_config(Path(config)) if config else Config()).zenoh
+
+
+def _cmd_threat_add(args: argparse.Namespace) -> int:
+    from mission_service.adapters.zenoh_bus import publish_threat
+
+    matched = publish_threat(
+        _zenoh_section(args.config), args.id, args.x, args.y, args.radius_m, args.ttl_s
+    )
+    print(f"threat {args.id} published{'' if matched else ' (no subscriber matched)'}")
+    return 0
+
+
+def _cmd_threat_remove(args: argparse.Namespace) -> int:
+    from mission_service.adapters.zenoh_bus import remove_threat
+
+    matched = remove_threat(_zenoh_section(args.config), args.id)
+    print(f"threat {args.id} removed{'' if matched else ' (no subscriber matched)'}")
+    return 0
+
+
 def _cmd_report(args: argparse.Namespace) -> int:
     from mission_service.report import write_report
 
@@ -198,6 +242,31 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--log", default="out/sim/flight.csv")
     s.add_argument("--summary", default="out/sim/summary.json")
     s.set_defaults(func=_cmd_simulate)
+
+    run = sub.add_parser("run", help="the daemon: fly the mission over MAVLink")
+    run.add_argument("--config", required=True)
+    run.add_argument("--out", default="out/run")
+    run.add_argument("--stay", action="store_true", help="keep serving after the mission")
+    run.set_defaults(func=_cmd_run)
+
+    d = sub.add_parser("demo", help="the embedded demo: SITL stub + service + threat on loopback")
+    d.add_argument("--out", default="out/demo")
+    d.set_defaults(func=_cmd_demo)
+
+    th = sub.add_parser("threat", help="publish threat reports over Zenoh")
+    thsub = th.add_subparsers(dest="threat_command", required=True, parser_class=_Parser)
+    ta = thsub.add_parser("add", help="PUT a threat report")
+    ta.add_argument("id")
+    ta.add_argument("x", type=float)
+    ta.add_argument("y", type=float)
+    ta.add_argument("--radius-m", type=float, default=10.0)
+    ta.add_argument("--ttl-s", type=float)
+    ta.add_argument("--config")
+    ta.set_defaults(func=_cmd_threat_add)
+    tr = thsub.add_parser("remove", help="DELETE a threat")
+    tr.add_argument("id")
+    tr.add_argument("--config")
+    tr.set_defaults(func=_cmd_threat_remove)
 
     r = sub.add_parser("report", help="plots of a flight log")
     r.add_argument("log")

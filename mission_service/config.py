@@ -40,7 +40,6 @@ class MissionConfig(_Section):
 
     terrain: Path | None = None
     obstacles: Path | None = None
-    planner: Literal["grid", "visibility"] = "grid"
     start: tuple[float, float] = (5.0, 5.0)
     goal: tuple[float, float] = (45.0, 45.0)
     home: tuple[float, float] | None = None
@@ -95,6 +94,8 @@ class ZenohConfig(_Section):
     connect: tuple[str, ...] = ()
     prefix: str = Field(default="fleet", pattern=r"^[A-Za-z0-9_.\-/]{1,128}$")
     max_radius_m: float = Field(default=100.0, gt=0.0)
+    allow_non_loopback: bool = False
+    """Listening beyond 127.0.0.1 must be asked for explicitly (Zenoh's default is everywhere)."""
 
 
 class Config(_Section):

@@ -108,6 +108,20 @@ def count_violations(rows: Sequence[LogRow], limits: Limits) -> dict[str, int]:
     return {"jerk": jerk, "acceleration": acc, "terrain_floor": floor}
 
 
+def min_threat_distance_m(
+    rows: Sequence[LogRow], threat: ThreatRecord, replans: Sequence[ReplanRecord]
+) -> float:
+    """Closest horizontal approach to the threat's centre from the moment its plan was flown.
+
+    That moment is ``t_received + latency`` of the replan the threat caused; without one (no
+    replan was needed or possible) it is the report's receipt.
+    """
+    latency_s = next((r.latency_ms / 1e3 for r in replans if r.threat_id == threat.id), 0.0)
+    t_from = threat.t_received + latency_s
+    d = [math.hypot(r.x - threat.x, r.y - threat.y) for r in rows if r.t >= t_from]
+    return min(d) if d else math.nan
+
+
 def _percentile(values: Sequence[float], q: float) -> float:
     finite = [v for v in values if math.isfinite(v)]
     return float(np.percentile(finite, q)) if finite else math.nan
@@ -144,6 +158,9 @@ def summarize(
     else:
         goal_dist = max_err = rms_err = max_dev = min_clear = math.nan
     violations = count_violations(rows, limits)
+    threat_docs = [
+        {**asdict(t), "min_distance_m": min_threat_distance_m(tracked, t, replans)} for t in threats
+    ]
     solve = [r.solve_us for r in rows]
     summary: dict[str, Any] = {
         "max_error_m": max_err,
@@ -155,7 +172,7 @@ def summarize(
         "reached_goal": bool(math.isfinite(goal_dist) and goal_dist <= goal_tolerance_m),
         "goal_distance_m": goal_dist,
         "replans": [asdict(r) for r in replans],
-        "threats": [asdict(t) for t in threats],
+        "threats": threat_docs,
         "mpc_step_us": {"median": _percentile(solve, 50), "p99": _percentile(solve, 99)},
         "fallback_steps": sum(r.fallback for r in rows),
         "rows": len(rows),

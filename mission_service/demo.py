@@ -1,0 +1,239 @@
+"""``mission-service demo``: the embedded default mission, everything on loopback.
+
+It starts the SITL stub (a child process speaking MAVLink over UDP), the service (this process)
+and a scripted threat publisher (a separate Zenoh session in this process). It flies the bundled
+50 x 50 m arena with alpha = 2 at 2 m/s; once the vehicle has covered a third of its path the
+publisher puts a threat on the part of the path still ahead, and the service replans around it.
+It writes ``flight.csv``, ``summary.json`` and the figures into the output folder.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from mission_service.adapters.terrain_files import BUNDLED_TERRAIN
+from mission_service.adapters.zenoh_bus import zenoh_config
+from mission_service.config import Config, config_from_mapping
+from mission_service.mission_setup import load_mission
+from mission_service.service import MissionService, install_signal_handlers
+
+DEMO_THREAT_ID = "demo-threat"
+DEMO_THREAT_RADIUS_M = 6.0
+PUBLISH_AFTER_FRACTION = 0.3
+THREAT_AT_FRACTION = 0.6
+
+
+def free_port(kind: int = socket.SOCK_DGRAM) -> int:
+    """A currently free loopback port (UDP by default)."""
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def demo_config(mavlink_port: int, zenoh_port: int, **mission: Any) -> Config:
+    """The demo's configuration: bundled terrain, loopback endpoints, Table 3.1 bounds."""
+    return config_from_mapping(
+        {
+            "mission": {
+                "terrain": str(BUNDLED_TERRAIN),
+                "start": [5.0, 5.0],
+                "goal": [45.0, 45.0],
+                "alpha": 2.0,
+                "speed_m_s": 2.0,
+                **mission,
+            },
+            "mavlink": {"url": f"udpin:127.0.0.1:{mavlink_port}"},
+            "zenoh": {"listen": [f"tcp/127.0.0.1:{zenoh_port}"]},
+        }
+    )
+
+
+def start_stub(cfg: Config, extra_args: tuple[str, ...] = ()) -> subprocess.Popen[bytes]:
+    """The SITL stub as a child process, dialling the service's MAVLink port."""
+    port = cfg.mavlink.url.rsplit(":", 1)[1]
+    hx, hy = cfg.mission.home_xy
+    terrain = cfg.mission.terrain if cfg.mission.terrain is not None else BUNDLED_TERRAIN
+    return subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "sitl_stub",
+            "--mavlink",
+            f"udpout:127.0.0.1:{port}",
+            "--terrain",
+            str(terrain),
+            "--home",
+            f"{hx},{hy}",
+            "--autopilot",
+            cfg.mavlink.autopilot,
+            "--hover-thrust",
+            str(cfg.vehicle.hover_thrust),
+            *extra_args,
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
+
+
+def stop_process(proc: subprocess.Popen[bytes]) -> None:
+    """Terminate a child and reap it."""
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout=5.0)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=5.0)
+
+
+def point_along(waypoints: np.ndarray, fraction: float) -> tuple[float, float]:
+    """The horizontal point at ``fraction`` of a polyline's length."""
+    xy = waypoints[:, :2]
+    seg = np.linalg.norm(np.diff(xy, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    target = fraction * s[-1]
+    k = int(np.clip(np.searchsorted(s, target) - 1, 0, len(seg) - 1))
+    u = (target - s[k]) / seg[k] if seg[k] > 0 else 0.0
+    p = xy[k] + u * (xy[k + 1] - xy[k])
+    return float(p[0]), float(p[1])
+
+
+class ThreatScript:
+    """A separate Zenoh session that watches the vehicle and reports a threat ahead of it.
+
+    It follows ``.../state`` and the first ``.../plan``; once the vehicle has covered
+    ``PUBLISH_AFTER_FRACTION`` of the straight start-goal distance in ``track``, it PUTs a threat
+    at ``THREAT_AT_FRACTION`` of the planned path.
+    """
+
+    def __init__(self, cfg: Config, radius_m: float = DEMO_THREAT_RADIUS_M) -> None:
+        self.cfg = cfg
+        self.radius_m = radius_m
+        self.published: tuple[float, float] | None = None
+        self._plan: np.ndarray | None = None
+        self._lock = threading.Lock()
+        conf = zenoh_config("peer", (), self.cfg.zenoh.listen)
+        self._session = zenoh.open(conf)
+        prefix = cfg.zenoh.prefix
+        vehicle = f"{prefix}/vehicles/{cfg.vehicle.id}"
+        self._subs = [
+            self._session.declare_subscriber(f"{vehicle}/plan", self._on_plan),
+            self._session.declare_subscriber(f"{vehicle}/state", self._on_state),
+        ]
+        self._key = f"{prefix}/threats/{DEMO_THREAT_ID}"
+
+    def _on_plan(self, sample: zenoh.Sample) -> None:
+        with self._lock:
+            if self._plan is None:
+                doc = json.loads(sample.payload.to_bytes())
+                self._plan = np.asarray(doc["waypoints"], dtype=np.float64)
+
+    def _on_state(self, sample: zenoh.Sample) -> None:
+        doc = json.loads(sample.payload.to_bytes())
+        with self._lock:
+            if self.published is not None or self._plan is None or doc.get("phase") != "track":
+                return
+            pos = doc.get("position_m")
+            if pos is None:
+                return
+            start, goal = self._plan[0, :2], self._plan[-1, :2]
+            covered = float(np.linalg.norm(np.asarray(pos[:2]) - start))
+            if covered < PUBLISH_AFTER_FRACTION * float(np.linalg.norm(goal - start)):
+                return
+            x, y = point_along(self._plan, THREAT_AT_FRACTION)
+            self.published = (x, y)
+        report = {"id": DEMO_THREAT_ID, "x": x, "y": y, "radius_m": self.radius_m}
+        self._session.put(self._key, json.dumps(report).encode())
+
+    def close(self) -> None:
+        for sub in self._subs:
+            sub.undeclare()
+        self._session.close()  # type: ignore[no-untyped-call]
+
+
+def _progress_printer() -> Callable[[str], None]:
+    def show(text: str) -> None:
+        print(f"[demo {time.strftime('%H:%M:%S')}] {text}", flush=True)
+
+    return show
+
+
+def format_summary(summary: dict[str, Any]) -> str:
+    """The short summary the demo prints."""
+    loop = summary.get("loop", {})
+    lines = [
+        f"goal reached: {summary['reached_goal']}",
+        f"tracking error: max {summary['max_error_m']:.3f} m, rms {summary['rms_error_m']:.3f} m",
+        f"min clearance above terrain: {summary['min_clearance_m']:.2f} m; "
+        f"constraint violations: {summary['constraint_violations']}",
+    ]
+    for t in summary.get("threats", []):
+        d = t.get("min_distance_m")
+        lines.append(
+            f"threat {t['id']} at ({t['x']:.1f}, {t['y']:.1f}) r={t['radius_m']:.1f} m: "
+            f"closest approach {d if d is None else round(d, 2)} m"
+        )
+    for r in summary.get("replans", []):
+        lines.append(f"replan for {r['threat_id']}: latency {r['latency_ms']:.1f} ms")
+    if loop:
+        lines.append(
+            f"loop: {loop['ticks']} ticks, period median {loop['period_us']['median']:.0f} us, "
+            f"jitter p99 {loop['jitter_us']['p99']:.0f} us, overruns {loop['overruns']}, "
+            f"MPC step median {summary['mpc_step_us']['median']:.0f} us "
+            f"p99 {summary['mpc_step_us']['p99']:.0f} us"
+        )
+    return "\n".join(lines)
+
+
+def run_demo(out_dir: Path) -> int:
+    """Fly the demo; returns the service's exit code."""
+    cfg = demo_config(free_port(), free_port(socket.SOCK_STREAM))
+    setup = load_mission(cfg)
+    show = _progress_printer()
+    service = MissionService(setup, out_dir, progress=show)
+    stub = start_stub(cfg)
+    script: ThreatScript | None = None
+    try:
+        install_signal_handlers(service)
+
+        def start_script_when_bus_up() -> None:
+            nonlocal script
+            deadline = time.monotonic() + 30.0
+            while service.bus is None or not service.bus.started:
+                if time.monotonic() > deadline:
+                    return
+                time.sleep(0.05)
+            script = ThreatScript(cfg)
+
+        starter = threading.Thread(target=start_script_when_bus_up, daemon=True)
+        starter.start()
+        code = service.run()
+        starter.join(timeout=5.0)
+    finally:
+        if script is not None:
+            script.close()
+        stop_process(stub)
+    summary = json.loads((out_dir / "summary.json").read_text())
+    try:
+        from mission_service.report import write_report
+
+        written = write_report(out_dir / "flight.csv", out_dir)
+        show(f"figures: {', '.join(p.name for p in written)}")
+    except ImportError as err:
+        show(f"no figures ({err}); install the 'plot' extra")
+    print(format_summary(summary))
+    if not math.isfinite(summary.get("max_error_m") or math.nan):
+        return max(code, 1)
+    return code
