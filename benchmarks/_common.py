@@ -114,7 +114,9 @@ def write_json(out_dir: Path, name: str, payload: Mapping[str, Any]) -> Path:
 def run_measuring_peak_rss(argv: Sequence[str], timeout_s: float = 600.0) -> tuple[str, float]:
     """Run a child process; return its stdout and its own peak RSS in MB (``wait4`` rusage).
 
-    On Linux ``ru_maxrss`` is in KiB. The child is killed if it outlives ``timeout_s``.
+    On Linux ``ru_maxrss`` is in KiB and starts from the parent's RSS at spawn time (exec keeps
+    the old address space's high-water mark), so call this while the parent is still small. The
+    child is killed if it outlives ``timeout_s``.
     """
     proc = subprocess.Popen(list(argv), stdout=subprocess.PIPE, text=True)
     killer = threading.Timer(timeout_s, proc.kill)

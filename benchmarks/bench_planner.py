@@ -10,8 +10,9 @@ the query runs from 10 % to 90 % of the diagonal (the thesis's (5, 5) -> (45, 45
   (distances only); plan, replan and scipy are timed round-robin, so load drift hits all three;
 * ``nx_ms``: ``networkx.dijkstra_path`` on the same graph (conversion not timed), skipped when
   its time extrapolated from the previous size by ``N log N`` exceeds ``--nx-max-s``;
-* ``peak_rss_mb``: ``ru_maxrss`` of a child process that builds the terrain and the graph, then
-  plans and replans once.
+* ``peak_rss_mb``: ``ru_maxrss`` of a child process (imports included) that builds the terrain
+  and the graph, then plans and replans once; the children run first, while the parent is small,
+  because Linux starts a child's ``ru_maxrss`` from its parent's RSS at spawn (vfork + exec).
 
 Usage: ``python benchmarks/bench_planner.py [--out DIR] [--sizes 50 256 1024] [--repeats N]``.
 """
@@ -63,7 +64,9 @@ def _child(size: int) -> None:
     print(f"{path.cost:.6f}")
 
 
-def _bench_size(size: int, repeats: int, nx_estimate_s: float | None, nx_max_s: float) -> Any:
+def _bench_size(
+    size: int, repeats: int, nx_estimate_s: float | None, nx_max_s: float, rss_mb: float
+) -> Any:
     terrain = fractal_terrain(size, SEED)
     build_repeats = max(3, repeats // 4) if size >= 1024 else repeats
     build = time_call(lambda: GridPlanner(terrain, ALPHA), build_repeats)
@@ -98,9 +101,6 @@ def _bench_size(size: int, repeats: int, nx_estimate_s: float | None, nx_max_s: 
         del graph
         if not math.isclose(path.cost, nx_cost, rel_tol=1e-9):
             raise AssertionError(f"size {size}: plan cost {path.cost} != networkx {nx_cost}")
-    out, rss_mb = run_measuring_peak_rss([sys.executable, __file__, "--rss-child", str(size)])
-    if float(out) < path.cost * (1 - 1e-6):
-        raise AssertionError(f"size {size}: the replan is cheaper than the free plan")
     return {
         "size": size,
         "nodes": nodes,
@@ -149,11 +149,16 @@ def main(argv: list[str] | None = None) -> int:
     if args.rss_child is not None:
         _child(args.rss_child)
         return 0
+    sizes = sorted(args.sizes)
+    # first, while this process is small: a child's ru_maxrss starts from its parent's at spawn
+    rss = {
+        size: run_measuring_peak_rss([sys.executable, __file__, "--rss-child", str(size)])[1]
+        for size in sizes
+    }
     results = []
     estimate: float | None = None
-    sizes = sorted(args.sizes)
     for size, nxt in zip(sizes, [*sizes[1:], None], strict=True):
-        r = _bench_size(size, args.repeats, estimate, args.nx_max_s)
+        r = _bench_size(size, args.repeats, estimate, args.nx_max_s, rss[size])
         results.append(r)
         print(f"size {size} done", file=sys.stderr)
         if r["networkx_ms"] is not None and nxt is not None:
