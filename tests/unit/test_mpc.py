@@ -1,0 +1,313 @@
+"""MPC tracker: QP vs an independent scipy solution, bounds, closed loop, failures, thrust box."""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import numpy as np
+import osqp
+import pytest
+import scipy.linalg
+import scipy.optimize
+
+from mission_service.config import Config
+from mission_service.core.estimator import DisturbanceObserver
+from mission_service.core.mpc import MpcInput, MpcParams, MpcTracker
+from mission_service.types import GRAVITY_M_S2, FloatArray, ReferenceWindow
+
+NP = 5
+DT = 0.1
+
+
+def _step_matrices(dt: float) -> tuple[FloatArray, FloatArray]:
+    """Exact zero-order-hold integration of p''' = j over dt (the test's own plant)."""
+    a = np.array([[1.0, dt, 0.5 * dt * dt], [0.0, 1.0, dt], [0.0, 0.0, 1.0]])
+    b = np.array([dt**3 / 6.0, dt**2 / 2.0, dt])
+    return a, b
+
+
+def _window(rng: np.random.Generator, x0: FloatArray, floor_offset: float) -> ReferenceWindow:
+    pos = x0[0] + rng.normal(0.0, 1.0, (NP + 1, 3))
+    vel = rng.normal(0.0, 2.0, (NP + 1, 3))
+    acc = rng.normal(0.0, 2.0, (NP + 1, 3))
+    floor = x0[0, 2] + floor_offset + rng.normal(0.0, 0.3, NP + 1)
+    return ReferenceWindow(0.0, DT, pos, vel, acc, floor)
+
+
+def _reference_axis_solve(
+    params: MpcParams, x0: FloatArray, win: ReferenceWindow, axis: int
+) -> FloatArray:
+    """The per-axis QP written from the module doc, built densely by superposition of unit-jerk
+    responses of the test's own plant, solved with scipy SLSQP (analytic gradients)."""
+    a, b = _step_matrices(params.dt_s)
+    q = np.diag([params.w_pos, params.w_vel, params.w_acc])
+    p_f = scipy.linalg.solve_discrete_are(a, b[:, None], q, np.array([[params.gamma]]))
+    ref = np.stack(
+        [win.position_m[1:, axis], win.velocity_m_s[1:, axis], win.acceleration_m_s2[1:, axis]], 1
+    )
+    jref = np.diff(win.acceleration_m_s2[:, axis]) / params.dt_s
+    lo, hi = params.acc_lower_m_s2[axis], params.acc_upper_m_s2[axis]
+    floor_axis = axis == 2
+    n_slack = 2 * NP if floor_axis else NP
+
+    def states(x_init: FloatArray, jerks: FloatArray) -> FloatArray:
+        xs, x = [], x_init
+        for k in range(NP):
+            x = a @ x + b * jerks[k]
+            xs.append(x)
+        return np.array(xs)  # (NP, 3)
+
+    free = states(x0[:, axis], np.zeros(NP))
+    resp = np.stack([states(np.zeros(3), np.eye(NP)[i]) for i in range(NP)], -1)  # (NP, 3, NP)
+    weights = [q] * (NP - 1) + [p_f]
+    hess = 2.0 * params.gamma * np.eye(NP)
+    grad = -2.0 * params.gamma * jref
+    for k in range(NP):
+        hess = hess + 2.0 * resp[k].T @ weights[k] @ resp[k]
+        grad = grad + 2.0 * resp[k].T @ weights[k] @ (free[k] - ref[k])
+    slack_w = np.array(
+        [params.acc_slack_weight] * NP + [params.floor_slack_weight] * (n_slack - NP)
+    )
+    big_h = scipy.linalg.block_diag(hess, 2.0 * params.slack_quadratic_weight * np.eye(n_slack))
+    big_g = np.concatenate([grad, slack_w])
+    eye, zero = np.eye(NP), np.zeros((NP, n_slack - NP))
+    acc_rows = resp[:, 2, :]
+    # rows >= 0: hi - a + s_a, a - lo + s_a [, z + s_f - floor]
+    g_mat = [np.hstack([-acc_rows, eye, zero]), np.hstack([acc_rows, eye, zero])]
+    g_off = [hi - free[:, 2], free[:, 2] - lo]
+    if floor_axis:
+        g_mat.append(np.hstack([resp[:, 0, :], np.zeros((NP, NP)), eye]))
+        g_off.append(free[:, 0] - win.floor_z_m[1:])
+    c_mat, c_off = np.vstack(g_mat), np.concatenate(g_off)
+    bounds = [(-params.jerk_max_m_s3, params.jerk_max_m_s3)] * NP + [(0.0, np.inf)] * n_slack
+    res = scipy.optimize.minimize(
+        lambda z: 0.5 * z @ big_h @ z + big_g @ z,
+        np.zeros(NP + n_slack),
+        jac=lambda z: big_h @ z + big_g,
+        hess=lambda z: big_h,
+        method="trust-constr",
+        bounds=scipy.optimize.Bounds(*np.array(bounds, dtype=float).T),
+        constraints=[scipy.optimize.LinearConstraint(c_mat, -c_off, np.inf)],
+        options={"gtol": 1e-10, "xtol": 1e-12, "maxiter": 5000},
+    )
+    assert res.status in (1, 2), res.message
+    return np.asarray(res.x[:NP])
+
+
+def _random_state(rng: np.random.Generator, params: MpcParams) -> FloatArray:
+    pos = rng.uniform(-10.0, 10.0, 3)
+    vel = rng.normal(0.0, 2.0, 3)
+    acc = rng.uniform(params.acc_lower_m_s2, params.acc_upper_m_s2)
+    return np.stack([pos, vel, acc])
+
+
+@pytest.mark.parametrize(
+    "params",
+    [MpcParams(), MpcParams(layout="block", eps_abs=1e-7, eps_rel=1e-7)],
+    ids=["per_axis-default", "block-eps1e-7"],
+)
+def test_first_jerk_matches_dense_scipy_solution(params: MpcParams) -> None:
+    tracker = MpcTracker(params)
+    rng = np.random.default_rng(7)
+    for case in range(8):
+        x0 = _random_state(rng, params)
+        win = _window(rng, x0, floor_offset=0.5 if case % 3 == 0 else -3.0)
+        out = tracker.step(MpcInput(x0[0], x0[1], x0[2]), win)
+        assert not out.fallback, out.status
+        for axis in range(3):
+            expected = _reference_axis_solve(params, x0, win, axis)
+            assert out.jerk_m_s3[axis] == pytest.approx(expected[0], abs=1e-3), (case, axis)
+
+
+def test_commands_stay_in_bounds_on_random_inputs() -> None:
+    params = MpcParams(control_period_s=0.02)
+    tracker = MpcTracker(params)
+    rng = np.random.default_rng(3)
+    lo, hi = params.acc_lower_m_s2, params.acc_upper_m_s2
+    for _ in range(200):
+        x0 = np.stack(
+            [rng.uniform(-50, 50, 3), rng.normal(0, 10, 3), rng.uniform(lo - 8.0, hi + 8.0)]
+        )
+        win = _window(rng, x0, floor_offset=rng.uniform(-5.0, 5.0))
+        big = ReferenceWindow(
+            0.0,
+            DT,
+            win.position_m * 5.0,
+            win.velocity_m_s * 5.0,
+            win.acceleration_m_s2 * 5.0,
+            win.floor_z_m,
+        )
+        out = tracker.step(MpcInput(x0[0], x0[1], x0[2]), big)
+        assert np.all(np.abs(out.jerk_m_s3) <= params.jerk_max_m_s3)
+        assert np.all(out.acceleration_m_s2 >= lo) and np.all(out.acceleration_m_s2 <= hi)
+        thrust = np.linalg.norm(out.acceleration_m_s2 + np.array([0.0, 0.0, GRAVITY_M_S2]))
+        assert params.f_min_m_s2 - 1e-9 <= thrust <= params.f_max_m_s2 + 1e-9
+
+
+def _circle(t: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """10 m circle at 2 m/s, z = 5 + sin(0.5 t)."""
+    r, w = 10.0, 0.2
+    p = np.stack([r * np.cos(w * t), r * np.sin(w * t), 5.0 + np.sin(0.5 * t)], -1)
+    v = np.stack([-r * w * np.sin(w * t), r * w * np.cos(w * t), 0.5 * np.cos(0.5 * t)], -1)
+    a = np.stack(
+        [-r * w * w * np.cos(w * t), -r * w * w * np.sin(w * t), -0.25 * np.sin(0.5 * t)], -1
+    )
+    return p, v, a
+
+
+def _closed_loop(
+    params: MpcParams,
+    duration_s: float,
+    disturbance: FloatArray | None = None,
+    observer: DisturbanceObserver | None = None,
+    reference: str = "circle",
+) -> FloatArray:
+    """Ideal plant v' = a_cmd + d, a_cmd' = j; returns |p - p_ref| at every control instant."""
+    tc = params.period_s
+    a_mat, b_vec = _step_matrices(tc)
+    d = np.zeros(3) if disturbance is None else disturbance
+    tracker = MpcTracker(params)
+    hover = np.array([1.0, 2.0, 3.0])
+
+    def ref_at(t: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        if reference == "circle":
+            return _circle(t)
+        z = np.zeros((np.size(t), 3))
+        return z + hover, z, z
+
+    p0, v0, a0 = (
+        _circle(np.array(0.0)) if reference == "circle" else (hover, np.zeros(3), np.zeros(3))
+    )
+    pos, vel, acc_cmd = p0.copy(), v0.copy(), a0.copy()
+    d_hat = np.zeros(3)
+    errors = []
+    for i in range(round(duration_s / tc)):
+        t = i * tc
+        rp, rv, ra = ref_at(t + params.dt_s * np.arange(NP + 1))
+        win = ReferenceWindow(t, params.dt_s, rp, rv, ra, np.full(NP + 1, -100.0))
+        out = tracker.step(MpcInput(pos, vel, acc_cmd, d_hat), win)
+        assert not out.fallback, out.status
+        jerk = out.jerk_m_s3
+        # exact integration over tc of p''' = j with a = a_cmd + d (d constant)
+        x = np.stack([pos, vel, acc_cmd + d])
+        x = a_mat @ x + np.outer(b_vec, jerk)
+        pos, vel, acc_cmd_next = x[0], x[1], x[2] - d
+        if observer is not None:
+            d_hat = observer.update(vel, acc_cmd, tc).disturbance_m_s2
+        acc_cmd = acc_cmd_next
+        errors.append(float(np.linalg.norm(pos - ref_at(np.array(t + tc))[0].reshape(3))))
+    return np.array(errors)
+
+
+def test_tracking_cost_follows_circle_closely() -> None:
+    errors = _closed_loop(MpcParams(control_period_s=0.02), duration_s=40.0)
+    # measured: 0.31 mm max (reference is a model trajectory; only solver tolerance remains)
+    assert errors.max() <= 0.05
+
+
+def test_thesis_cost_loses_the_reference() -> None:
+    """Eq. (3.1) as printed, Np = 5: measured max error 2.3 m (dt 0.1) and 83 m (dt 0.05) in
+    30 s; the tracking form stays below 1 mm on the same loop."""
+    coarse = _closed_loop(MpcParams(control_period_s=0.02, cost="thesis"), duration_s=30.0)
+    fine = _closed_loop(MpcParams(control_period_s=0.02, dt_s=0.05, cost="thesis"), duration_s=30.0)
+    assert coarse.max() > 1.0
+    assert fine.max() > 20.0
+    assert fine[-250:].min() > 10.0  # it does not come back
+
+
+def test_disturbance_observer_removes_steady_error() -> None:
+    params = MpcParams(control_period_s=0.02)
+    d = np.array([0.5, -0.5, 0.5])
+    plain = _closed_loop(params, 15.0, disturbance=d, reference="hover")
+    observed = _closed_loop(
+        params, 15.0, disturbance=d, observer=DisturbanceObserver(), reference="hover"
+    )
+    # without the observer the acceleration state hides the disturbance: a steady offset
+    assert plain[-50:].min() > 0.01
+    assert observed[-50:].max() < 1e-3
+
+
+def test_infeasible_floor_is_softened_and_reported() -> None:
+    params = MpcParams()
+    tracker = MpcTracker(params)
+    z = np.zeros((NP + 1, 3))
+    win = ReferenceWindow(0.0, DT, z.copy(), z.copy(), z.copy(), np.full(NP + 1, 50.0))
+    out = tracker.step(MpcInput(np.zeros(3), np.zeros(3), np.zeros(3)), win)
+    assert not out.fallback
+    assert out.floor_slack_m > 40.0
+    assert out.floor_margin_m == pytest.approx(-out.floor_slack_m)
+    # it climbs as hard as the jerk bound allows
+    assert out.jerk_m_s3[2] == pytest.approx(params.jerk_max_m_s3, abs=1e-3)
+
+
+def test_acceleration_outside_box_stays_feasible() -> None:
+    params = MpcParams()
+    tracker = MpcTracker(params)
+    z = np.zeros((NP + 1, 3))
+    win = ReferenceWindow(0.0, DT, z.copy(), z.copy(), z.copy(), np.full(NP + 1, -10.0))
+    a0 = params.acc_upper_m_s2 + 3.0 * params.dt_s * params.jerk_max_m_s3
+    out = tracker.step(MpcInput(np.zeros(3), np.zeros(3), a0), win)
+    assert not out.fallback
+    np.testing.assert_allclose(out.jerk_m_s3, -params.jerk_max_m_s3, atol=1e-3)
+
+
+def test_nan_input_returns_braking_fallback() -> None:
+    params = MpcParams()
+    tracker = MpcTracker(params)
+    z = np.zeros((NP + 1, 3))
+    win = ReferenceWindow(0.0, DT, z.copy(), z.copy(), z.copy(), np.zeros(NP + 1))
+    out = tracker.step(
+        MpcInput(np.array([np.nan, 0.0, 0.0]), np.array([3.0, 0.0, -1.0]), np.zeros(3)), win
+    )
+    assert out.fallback and out.status == "non-finite input"
+    # brakes: acceleration against the velocity, within the bounds
+    assert out.jerk_m_s3[0] < 0.0 and out.jerk_m_s3[2] > 0.0
+    assert np.all(np.abs(out.jerk_m_s3) <= params.jerk_max_m_s3)
+
+
+def test_max_iter_one_falls_back_without_raising() -> None:
+    params = MpcParams(max_iter=1, check_termination=1)
+    tracker = MpcTracker(params)
+    rng = np.random.default_rng(11)
+    x0 = _random_state(rng, params)
+    out = tracker.step(MpcInput(x0[0], x0[1], x0[2]), _window(rng, x0, 1.0))
+    assert out.fallback
+    assert out.status == "maximum iterations reached"
+    assert np.all(np.abs(out.jerk_m_s3) <= params.jerk_max_m_s3)
+
+
+def test_solver_exception_falls_back(monkeypatch: pytest.MonkeyPatch) -> None:
+    tracker = MpcTracker(MpcParams())
+
+    def boom(self: osqp.OSQP, raise_error: bool = False) -> None:
+        raise RuntimeError("solver exploded")
+
+    monkeypatch.setattr(osqp.OSQP, "solve", boom)
+    z = np.zeros((NP + 1, 3))
+    win = ReferenceWindow(0.0, DT, z.copy(), z.copy(), z.copy(), np.zeros(NP + 1))
+    out = tracker.step(MpcInput(np.ones(3), np.ones(3), np.zeros(3)), win)
+    assert out.fallback and "solver exploded" in out.status
+
+
+@pytest.mark.parametrize("hover", [0.3, 0.5, 0.7])
+@pytest.mark.parametrize("acc_max", [3.0, 20.0])
+def test_every_box_corner_respects_thrust_limit(hover: float, acc_max: float) -> None:
+    params = MpcParams(f_max_m_s2=GRAVITY_M_S2 / hover, acc_max_m_s2=acc_max)
+    assert params.acc_z_max_m_s2 < params.f_max_m_s2 - GRAVITY_M_S2
+    lo, hi = params.acc_lower_m_s2, params.acc_upper_m_s2
+    norms = []
+    for corner in itertools.product(*zip(lo, hi, strict=True)):
+        norms.append(math.hypot(corner[0], corner[1], corner[2] + GRAVITY_M_S2))
+    assert min(norms) >= params.f_min_m_s2 - 1e-9
+    assert max(norms) <= params.f_max_m_s2 + 1e-9
+
+
+def test_default_box_split_is_tight_and_equal() -> None:
+    params = MpcParams.from_config(Config())
+    assert params.f_max_m_s2 == pytest.approx(2.0 * GRAVITY_M_S2)
+    assert params.period_s == pytest.approx(0.02)
+    assert params.acc_xy_max_m_s2 == pytest.approx(params.acc_z_max_m_s2)
+    corner = np.array([params.acc_xy_max_m_s2] * 2 + [params.acc_z_max_m_s2 + GRAVITY_M_S2])
+    assert np.linalg.norm(corner) == pytest.approx(params.f_max_m_s2)
+    assert params.acc_z_min_m_s2 == pytest.approx(5.0 - GRAVITY_M_S2)
