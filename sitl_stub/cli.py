@@ -1,0 +1,130 @@
+"""``sitl-stub``: the simulated quadrotor and its autopilot on a MAVLink UDP endpoint.
+
+Positions are local to the autopilot's origin: ``--start X,Y[,Z]`` in ENU metres (east, north,
+height above the origin; without Z, or with Z below the ground there, it rests on the ground).
+With ``--terrain PATH --home X,Y`` the origin is the terrain point ``home`` (world ENU) and the
+ground under local ``(n, e)`` is ``d = -(H(home + (e, n)) - H(home))``; else the ground is d = 0.
+Bad input exits 2 with one line on stderr; SIGINT / SIGTERM stop it cleanly (exit 0).
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from types import FrameType
+
+import numpy as np
+
+from mission_service.adapters.terrain_files import load_terrain
+from mission_service.core.terrain import Terrain
+from mission_service.errors import InputError
+from sitl_stub.autopilot import Autopilot, AutopilotConfig, Flavour
+from sitl_stub.dynamics import GroundFn, QuadState, Simulator, flat_ground
+from sitl_stub.link import SitlLink
+from sitl_stub.params import VehicleParams
+
+
+def _floats(flag: str, text: str, counts: tuple[int, ...]) -> tuple[float, ...]:
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) not in counts or not np.all(np.isfinite(values)):
+        raise InputError(f"{flag}: expected {' or '.join(map(str, counts))} numbers, got {text!r}")
+    return values
+
+
+def terrain_ground(terrain: Terrain, home_x_m: float, home_y_m: float) -> GroundFn:
+    """Local ground ``d(n, e) = -(H(home_x + e, home_y + n) - H(home))`` of a terrain."""
+    home_h = float(terrain.height_at(home_x_m, home_y_m))
+
+    def ground_down_m(north_m: float, east_m: float) -> float:
+        return home_h - float(terrain.height_at(home_x_m + east_m, home_y_m + north_m))
+
+    return ground_down_m
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command line (see the module docstring)."""
+    p = argparse.ArgumentParser(prog="sitl-stub", description=__doc__.splitlines()[0])
+    p.add_argument("--mavlink", default="udpout:127.0.0.1:14540", help="udpin:/udpout:HOST:PORT")
+    p.add_argument("--start", default="0,0", help="X,Y[,Z] ENU metres local to the origin")
+    p.add_argument("--autopilot", choices=[f.value for f in Flavour], default="px4")
+    p.add_argument("--hover-thrust", type=float, default=0.5)
+    p.add_argument("--offboard-loss-s", type=float, default=1.0, help="PX4 COM_OF_LOSS_T")
+    p.add_argument("--terrain", type=Path, help=".npy/.npz terrain; needs --home")
+    p.add_argument("--home", help="X,Y world ENU metres of the origin on the terrain")
+    p.add_argument("--rate-hz", type=float, default=500.0, help="physics rate (>= 250)")
+    p.add_argument("--speed", type=float, default=1.0, help="sim time per wall second")
+    p.add_argument("--lockstep", action="store_true", help="advance only on SET_ATTITUDE_TARGET")
+    p.add_argument("--lockstep-rate-hz", type=float, default=50.0, help="sim advance per setpoint")
+    p.add_argument("--log", type=Path, help="CSV of the true state at 50 Hz")
+    p.add_argument("--seed", type=int, default=0, help="seed of the sensor noise")
+    p.add_argument("--noise-m", type=float, default=0.0, help="position noise std, metres")
+    p.add_argument("--wind", default="0,0,0", help="N,E,D constant wind, m/s")
+    p.add_argument("--drag", type=float, default=0.05, help="linear drag, 1/s")
+    p.add_argument("--system-id", type=int, default=1)
+    return p
+
+
+def build_link(args: argparse.Namespace) -> SitlLink:
+    """The simulator, autopilot and link the arguments describe; InputError on bad input."""
+    wind = _floats("--wind", args.wind, (3,))
+    try:
+        params = VehicleParams(
+            hover_thrust=args.hover_thrust,
+            drag_1_s=args.drag,
+            wind_ned_m_s=(wind[0], wind[1], wind[2]),
+            noise_m=args.noise_m,
+        )
+    except ValueError as err:
+        raise InputError(str(err)) from None
+    ground: GroundFn = flat_ground
+    if args.terrain is not None:
+        if args.home is None:
+            raise InputError("--terrain needs --home X,Y (the origin on the terrain)")
+        home_x, home_y = _floats("--home", args.home, (2,))
+        terrain = load_terrain(args.terrain)
+        if not bool(terrain.contains(home_x, home_y)):
+            raise InputError(f"--home {args.home}: outside the terrain {args.terrain}")
+        ground = terrain_ground(terrain, home_x, home_y)
+    start = _floats("--start", args.start, (2, 3))
+    height = start[2] if len(start) == 3 else -np.inf
+    state = QuadState(position_ned_m=np.array([start[1], start[0], -height]))
+    config = AutopilotConfig(flavour=Flavour(args.autopilot), offboard_loss_s=args.offboard_loss_s)
+    try:
+        sim = Simulator(
+            params, state=state, ground_down_m=ground, rate_hz=args.rate_hz, seed=args.seed
+        )
+        return SitlLink(
+            sim,
+            Autopilot(config, params),
+            args.mavlink,
+            system_id=args.system_id,
+            speed=args.speed,
+            lockstep_rate_hz=args.lockstep_rate_hz if args.lockstep else None,
+            log_path=args.log,
+        )
+    except (ValueError, OSError) as err:
+        raise InputError(str(err)) from None
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``sitl-stub`` console script."""
+    args = build_parser().parse_args(argv)
+    try:
+        link = build_link(args)
+    except InputError as err:
+        print(f"sitl-stub: {err}", file=sys.stderr)
+        return 2
+
+    def on_signal(signum: int, frame: FrameType | None) -> None:
+        link.stop()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    link.run()
+    return 0
