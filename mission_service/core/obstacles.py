@@ -98,29 +98,36 @@ def points_in_union_interior(points_m: ArrayLike, blocks: Sequence[Block]) -> Bo
 def segments_enter_blocks(p0_m: ArrayLike, p1_m: ArrayLike, blocks: Sequence[Block]) -> BoolArray:
     """``(M, B)``: whether segment ``m`` passes through the open interior of block ``b``.
 
-    Liang-Barsky clipping on the open box: per axis with ``d_a = p1_a - p0_a != 0`` the segment is
-    strictly between the planes for ``l`` in ``(min(t_lo, t_hi), max(t_lo, t_hi))`` with
+    Only the pairs whose bounding boxes overlap as open boxes are clipped. Liang-Barsky clipping
+    on the open box: per axis with ``d_a = p1_a - p0_a != 0`` the segment is strictly between
+    the planes for ``l`` in ``(min(t_lo, t_hi), max(t_lo, t_hi))`` with
     ``t = (plane - p0_a) / d_a``; an axis with ``d_a = 0`` constrains nothing here. The clipped
     interval ``[l0, l1]`` (with ``0 <= l0``, ``l1 <= 1``) is judged at its midpoint ``lm``: the
     margin along the segment is concave and >= 0 at both ends of the interval, so
     ``margin(r(lm)) >= s*/2`` and the segment enters exactly when ``margin(r(lm)) > tol`` (up to
     the tolerance; an axis with ``d_a = 0`` outside its slab gives a negative margin).
     """
-    p0 = _as_points(p0_m)[:, None, :]
-    p1 = _as_points(p1_m)[:, None, :]
-    lo, hi = _corners(blocks)
-    d = p1 - p0
+    p0_all = _as_points(p0_m)
+    p1_all = _as_points(p1_m)
+    lo_all, hi_all = _corners(blocks)
+    low = np.minimum(p0_all, p1_all)[:, None, :]
+    high = np.maximum(p0_all, p1_all)[:, None, :]
+    overlap = np.all((low < hi_all[None]) & (high > lo_all[None]), axis=2)
+    m, b = np.nonzero(overlap)
+    p0, d = p0_all[m], p1_all[m] - p0_all[m]
+    lo, hi = lo_all[b], hi_all[b]
     flat = d == 0.0
     with np.errstate(divide="ignore", invalid="ignore"):
-        t_lo = (lo[None] - p0) / d
-        t_hi = (hi[None] - p0) / d
-    enter = np.where(flat, -np.inf, np.minimum(t_lo, t_hi)).max(axis=2)
-    leave = np.where(flat, np.inf, np.maximum(t_lo, t_hi)).min(axis=2)
+        t_lo = (lo - p0) / d
+        t_hi = (hi - p0) / d
+    enter = np.where(flat, -np.inf, np.minimum(t_lo, t_hi)).max(axis=1)
+    leave = np.where(flat, np.inf, np.maximum(t_lo, t_hi)).min(axis=1)
     l0 = np.maximum(enter, 0.0)
     l1 = np.minimum(leave, 1.0)
     lm = np.clip(0.5 * (l0 + l1), 0.0, 1.0)
-    r = p0 + lm[..., None] * d
-    return np.asarray(_margin(r, lo[None], hi[None]) > INTERIOR_TOL_M)
+    out = np.zeros(overlap.shape, dtype=np.bool_)
+    out[m, b] = _margin(p0 + lm[:, None] * d, lo, hi) > INTERIOR_TOL_M
+    return out
 
 
 def segment_enters_block(p0_m: ArrayLike, p1_m: ArrayLike, block: Block) -> bool:
