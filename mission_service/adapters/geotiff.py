@@ -113,7 +113,8 @@ def parse_geotiff(data: bytes) -> GeoTiff:
     layout = _layout(tags, order)
     raw = _decode_image(data, tags, layout)
     nodata = _nodata(tags)
-    pixels = raw.astype(np.float64)
+    with np.errstate(invalid="ignore"):  # signalling NaNs in float data stay NaN
+        pixels = raw.astype(np.float64)
     if nodata is not None:
         pixels[_nodata_mask(raw, nodata)] = np.nan
     geo = _geokeys(tags)

@@ -447,7 +447,6 @@ def test_numpy_formats_and_bundled_terrain(tmp_path: Path) -> None:
     assert (terrain.dx_m, terrain.dy_m) == (2.0, 3.0)
     bundled = load_terrain(BUNDLED_TERRAIN)
     assert bundled.heights_m.shape == (50, 50)
-    assert (tmp_path / "missing.tif").exists() is False
     with pytest.raises(InputError, match="no such"):
         load_terrain(tmp_path / "missing.tif")
     (tmp_path / "c.png").write_bytes(b"")
