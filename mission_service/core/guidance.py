@@ -267,7 +267,7 @@ def sine_wave(
     axis at ``heading_rad`` from east, ``n`` its left normal), as a polyline.
 
     With ``h = lambda / samples`` the chords stay within ``A (2 pi / lambda)^2 h^2 / 8`` of the
-    curve (5e-5 m for A = 3 m, lambda = 30 m and the default 256 samples).
+    curve (2.3e-4 m for A = 3 m, lambda = 30 m and the default 256 samples).
     """
     if not (amplitude_m >= 0 and wavelength_m > 0 and length_m > 0 and samples_per_wavelength > 1):
         raise ValueError("sine wave needs amplitude >= 0, wavelength, length and samples > 0")
