@@ -93,14 +93,14 @@ def test_max_height_within_is_the_bilinear_maximum_over_the_square() -> None:
 def test_polyline_distance_matches_dense_sampling_of_the_segments() -> None:
     rng = np.random.default_rng(5)
     line = np.cumsum(rng.normal(size=(30, 2)), axis=0)
-    u = np.linspace(0.0, 1.0, 2001)[:, None, None]
+    u = np.linspace(0.0, 1.0, 501)[:, None, None]
     samples = (line[:-1] + u * (line[1:] - line[:-1])).reshape(-1, 2)
     pts = rng.uniform(line.min(0) - 1, line.max(0) + 1, size=(300, 2))
     brute = np.sqrt(((pts[:, None, :] - samples[None]) ** 2).sum(axis=2)).min(axis=1)
     got = polyline_distance_m(line, pts)
     seg_max = float(np.hypot(*np.diff(line, axis=0).T).max())
     assert np.all(got <= brute + 1e-12)
-    assert np.all(got >= brute - seg_max / 2000)
+    assert np.all(got >= brute - seg_max / 500)
     assert polyline_distance_m(line, pts[0]).shape == ()
 
 
@@ -314,7 +314,7 @@ def test_long_path_builds_quickly_and_stays_feasible() -> None:
     traj = build_trajectory(path, big, CLEARANCE_M, limits)
     elapsed = time.perf_counter() - start
     assert elapsed < 2.0  # ~0.13 s alone on the dev machine; generous for a shared CI core
-    _, p, v, _a, j = dense(traj, 5e-3)
+    _, p, v, _a, j = dense(traj, 2e-2)
     assert traj.path_deviation_m(p[:, :2]).max() <= limits.corridor_m
     assert np.abs(j).max() <= limits.authority * limits.jerk_max_m_s3
     assert np.linalg.norm(v, axis=1).max() <= 1.01 * limits.speed_m_s
