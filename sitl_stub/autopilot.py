@@ -28,7 +28,7 @@ from enum import Enum, StrEnum
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from sitl_stub.dynamics import FloatArray, QuadState, quat_mul, quat_yaw_rad
+from sitl_stub.dynamics import FloatArray, QuadState, cross3, quat_mul, quat_yaw_rad
 from sitl_stub.params import VehicleParams
 
 ATT_P_1_S = 6.0
@@ -212,12 +212,12 @@ def attitude_thrust_from_accel(
     limit = -f[2] * math.tan(MAX_TILT_RAD)
     if horizontal > limit:
         f[:2] *= limit / horizontal
-    magnitude = float(np.linalg.norm(f))
+    magnitude = math.hypot(f[0], f[1], f[2])
     z_b = -f / magnitude
     x_c = np.array([math.cos(yaw_rad), math.sin(yaw_rad), 0.0])
-    y_b = np.cross(z_b, x_c)
-    y_b /= np.linalg.norm(y_b)
-    x_b = np.cross(y_b, z_b)
+    y_b = cross3(z_b, x_c)
+    y_b /= math.hypot(y_b[0], y_b[1], y_b[2])
+    x_b = cross3(y_b, z_b)
     q = quat_from_matrix(np.column_stack([x_b, y_b, z_b]))
     return q, min(magnitude * params.hover_thrust / g, 1.0)
 
@@ -231,7 +231,7 @@ def attitude_rates(q: FloatArray, q_sp: FloatArray, max_rate_rad_s: float) -> Fl
 
 
 def _clip_norm(v: FloatArray, limit: float) -> FloatArray:
-    norm = float(np.linalg.norm(v))
+    norm = math.hypot(v[0], v[1], v[2])
     return v if norm <= limit else v * (limit / norm)
 
 

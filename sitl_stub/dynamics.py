@@ -57,11 +57,18 @@ def quat_mul(a: FloatArray, b: FloatArray) -> FloatArray:
 
 def quat_exp(rotvec: FloatArray) -> FloatArray:
     """Exponential map (eq. 2.2): ``exp(phi) = (cos(|phi|/2), sin(|phi|/2) phi/|phi|)``."""
-    angle = float(np.linalg.norm(rotvec))
+    angle = math.hypot(rotvec[0], rotvec[1], rotvec[2])
     if angle < 1e-12:
         return np.array([1.0, 0.5 * rotvec[0], 0.5 * rotvec[1], 0.5 * rotvec[2]])
     s = math.sin(0.5 * angle) / angle
     return np.array([math.cos(0.5 * angle), s * rotvec[0], s * rotvec[1], s * rotvec[2]])
+
+
+def cross3(a: FloatArray, b: FloatArray) -> FloatArray:
+    """``a x b`` of 3-vectors (np.cross costs ~20 us per call on small arrays)."""
+    ax, ay, az = float(a[0]), float(a[1]), float(a[2])
+    bx, by, bz = float(b[0]), float(b[1]), float(b[2])
+    return np.array([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx])
 
 
 def quat_rotate(q: FloatArray, v: FloatArray) -> FloatArray:
@@ -131,7 +138,7 @@ def physics_step(
     w1 = _first_order(w0, w_cmd, decay_w)
     phi = w_cmd * dt_s + (w0 - w_cmd) * params.tau_rate_s * (1.0 - decay_w)
     q1 = quat_mul(state.attitude_q, quat_exp(phi))
-    q1 = q1 / np.linalg.norm(q1)
+    q1 = q1 / math.hypot(q1[0], q1[1], q1[2], q1[3])
 
     scale = -g / params.hover_thrust
     f0 = quat_rotate(state.attitude_q, np.array([0.0, 0.0, scale * state.thrust_norm]))

@@ -16,7 +16,9 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
+from mission_service.adapters.terrain_files import BUNDLED_TERRAIN, load_terrain
 from sitl_stub.autopilot import Autopilot, AutopilotConfig, Flavour, px4_custom_mode
+from sitl_stub.cli import build_link, build_parser
 from sitl_stub.dynamics import QuadState, Simulator
 from sitl_stub.link import SitlLink
 from sitl_stub.params import VehicleParams
@@ -271,3 +273,16 @@ def test_cli_bad_input_exits_2(tmp_path: Any) -> None:
         )
         assert proc.returncode == 2, args
         assert len(proc.stderr.strip().splitlines()) == 1 and "Traceback" not in proc.stderr
+
+
+def test_cli_terrain_start_rests_on_the_terrain() -> None:
+    argv = ["--mavlink", "udpout:127.0.0.1:9", "--terrain", str(BUNDLED_TERRAIN)]
+    link = build_link(build_parser().parse_args([*argv, "--home", "20,25", "--start", "3,-4"]))
+    try:
+        terrain = load_terrain(BUNDLED_TERRAIN)
+        above_home = float(terrain.height_at(23.0, 21.0) - terrain.height_at(20.0, 25.0))
+        n, e, d = link.sim.state.position_ned_m
+        assert (n, e) == (-4.0, 3.0) and d == pytest.approx(-above_home, abs=1e-12)
+        assert link.sim.state.on_ground
+    finally:
+        link.stop()
