@@ -12,8 +12,9 @@ Cost forms (``MpcParams.cost``):
 
 * ``"thesis"``: eq. (3.1) as printed, ``sum_{i=1..Np} (p_ref[i] - p[i])^2 + gamma sum_i j[i]^2``.
   Measured in closed loop on the ideal model (tests/unit/test_mpc.py, a 10 m circle at 2 m/s with
-  a sinusoidal z, control period 0.02 s): with Np = 5 and dt = 0.1 s the error grows without
-  bound (past 1 m within a few seconds, hundreds of metres after 20 s). The reason: only position
+  a sinusoidal z, control period 0.02 s, 30 s): with Np = 5 and dt = 0.1 s the loop is unstable
+  and ends in a limit cycle held by the jerk/acceleration boxes, max error 2.2 m; with dt =
+  0.05 s it drifts away, 68 m after 30 s (the "tracking" form: 0.1 mm). The reason: only position
   is penalised, over 0.5 s, and nothing past the horizon, so each solve happily ends the horizon
   with a large velocity/acceleration that the next solve has to fight; the receding-horizon loop
   of a third-order integrator with that short horizon is unstable. The form is kept for
@@ -58,13 +59,19 @@ is ``a_cmd``), and it returns the next command ``a_cmd + j * control_period``.
 Solver: one OSQP problem per axis (``layout="per_axis"``, the default) or one block problem for
 the three axes (``layout="block"``), set up once in ``MpcTracker.__init__``; each step only
 updates ``q``, ``l``, ``u`` and solves, warm-started from the previous solution (OSQP's
-``warm_starting``). benchmarks/bench_mpc.py measures both layouts. Default settings: ``eps_abs =
-eps_rel = 1e-5``, ``polishing`` off, ``max_iter = 400``, ``check_termination = 5``: the jerks
-agree with a dense reference solution to about 1e-4 m/s^3. A ``solved inaccurate`` or ``maximum
-iterations reached`` iterate is used only if it violates no constraint row by more than
-``violation_tol``; any other status, a non-finite input or an OSQP exception gives the braking
-fallback (``fallback=True``): the acceleration is driven toward ``-v / fallback_brake_time_s``
-(clipped to the boxes) with jerk ``(a_des - a) / dt``, clipped to ``jerk_max``.
+``warm_starting``). The jerk variables are scaled by ``jerk_max`` inside the QP (``w = j /
+jerk_max``) to bring their Hessian near the slacks'. Settings: ``eps_abs = eps_rel = 1e-6``,
+``rho = 1``, ``polishing`` off, ``max_iter = 4000``, ``check_termination = 5``; on cold-started
+random problems (tests) the per-axis jerks agree with a dense scipy solution to < 1e-3 m/s^3
+(3e-4 measured); the block layout needs ``eps = 1e-7`` for that (its residuals are taken over
+all axes). Measured in the benchmark's closed loop (2000 steps, shared 2-core machine): bare
+OSQP 26 us median per step for the three axes (per_axis) vs 36 us (block), but the step itself
+217 us vs 180 us median, the Python side of three OSQP wrapper calls dominating.
+A ``solved inaccurate`` or ``maximum iterations reached`` iterate is used only if it violates
+no constraint row by more than ``violation_tol``; any other status, a non-finite input or an
+OSQP exception gives the braking fallback (``fallback=True``): the acceleration is driven toward
+``-v / fallback_brake_time_s`` (clipped to the boxes) with jerk ``(a_des - a) / dt``, clipped to
+``jerk_max``.
 """
 
 from __future__ import annotations
@@ -357,6 +364,7 @@ class MpcTracker:
         self._qps = tuple(AxisQp.build(params, has_floor=(ax == _Z_AXIS)) for ax in range(3))
         layout = [(0,), (1,), (2,)] if params.layout == "per_axis" else [(0, 1, 2)]
         self._groups = tuple(self._make_group(axes) for axes in layout)
+        self._lower, self._upper = params.acc_lower_m_s2, params.acc_upper_m_s2
 
     def _make_group(self, axes: tuple[int, ...]) -> _Group:
         qps = [self._qps[ax] for ax in axes]
@@ -408,7 +416,7 @@ class MpcTracker:
         jerk_ref = (
             np.zeros((n, 3)) if p.cost == "thesis" else np.diff(ref[:, 2, :], axis=0) / p.dt_s
         )
-        lower, upper = p.acc_lower_m_s2 + d, p.acc_upper_m_s2 + d
+        lower, upper = self._lower + d, self._upper + d
         jerks = np.empty((n, 3))
         iterations, solve_us, statuses = 0, 0.0, []
         for group in self._groups:
@@ -474,7 +482,7 @@ class MpcTracker:
         a_safe = np.nan_to_num(a_cmd, nan=0.0, posinf=0.0, neginf=0.0)
         d_safe = np.nan_to_num(d, nan=0.0, posinf=0.0, neginf=0.0)
         x_safe[2] = a_safe + d_safe
-        a_des = np.clip(-x_safe[1] / p.fallback_brake_time_s, p.acc_lower_m_s2, p.acc_upper_m_s2)
+        a_des = np.clip(-x_safe[1] / p.fallback_brake_time_s, self._lower, self._upper)
         jerk = np.clip((a_des - a_safe) / p.dt_s, -p.jerk_max_m_s3, p.jerk_max_m_s3)
         jerks = np.tile(jerk, (p.horizon, 1))
         floor_safe = np.nan_to_num(floor, nan=-np.inf)
@@ -494,7 +502,7 @@ class MpcTracker:
         p = self.params
         predicted = rollout(x0, jerks, p.dt_s)
         gap = predicted[1:, 0, _Z_AXIS] - floor
-        acc = np.clip(a_cmd + jerks[0] * p.period_s, p.acc_lower_m_s2, p.acc_upper_m_s2)
+        acc = np.clip(a_cmd + jerks[0] * p.period_s, self._lower, self._upper)
         return MpcOutput(
             jerk_m_s3=jerks[0].copy(),
             acceleration_m_s2=acc,
