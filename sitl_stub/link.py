@@ -120,6 +120,7 @@ class SitlLink:
         self.sim = sim
         self.autopilot = autopilot
         self.system_id = system_id
+        self.component_id = component_id
         self.speed = speed
         self.lockstep_steps = (
             None if lockstep_rate_hz is None else max(1, round(sim.rate_hz / lockstep_rate_hz))
@@ -297,8 +298,8 @@ class SitlLink:
             return
         if self._listen:
             self._peer = addr
-        target = getattr(msg, "target_system", 0)
-        if target not in (0, self.system_id):
+        target = (getattr(msg, "target_system", 0), getattr(msg, "target_component", 0))
+        if target[0] not in (0, self.system_id) or target[1] not in (0, self.component_id):
             return
         kind = msg.get_type()
         ap = self.autopilot

@@ -72,9 +72,9 @@ class Gcs:
     def send(self, msg: Any) -> None:
         self.send_raw(msg.pack(self.tx))
 
-    def command(self, command: int, *params: float, target: int = 1) -> None:
+    def command(self, command: int, *params: float, target: int = 1, component: int = 1) -> None:
         p = [*params, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0][:7]
-        self.send(self.tx.command_long_encode(target, 1, command, 0, *p))
+        self.send(self.tx.command_long_encode(target, component, command, 0, *p))
 
     def ack(self, command: int, timeout_s: float = 5.0) -> Any:
         return self.wait("COMMAND_ACK", timeout_s, lambda m: m.command == command)
@@ -216,6 +216,7 @@ def test_foreign_system_ids_are_ignored(gcs: Gcs) -> None:
             gcs.ack(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, timeout_s=0.5)
         assert not link.autopilot.armed and link.foreign_messages == 1
         gcs.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1, target=7)  # not addressed to it
+        gcs.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1, component=100)  # a camera's
         with pytest.raises(AssertionError):
             gcs.ack(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, timeout_s=0.5)
         companion = mavlink.MAVLink(None, srcSystem=1, srcComponent=191)
