@@ -10,7 +10,8 @@ z; this module builds that ``p_path(t)`` from a :class:`PlannedPath` (thesis ch.
    of every no-fly disk and building footprint (grown by ``KEEP_OUT_MARGIN_M``). The fixed point is
    a gentle curve wherever the corridor allows; two short final averages make it C2.
 2. Vertical profile. The floor is ``f(s) = max_{|xy - c(s)|_inf <= r} H(xy) + clearance`` with H
-   the bilinear terrain and ``r = tracking_bound_m + DS_M / 2`` (:func:`max_height_within`, exact).
+   the bilinear terrain and ``r = tracking_bound_m + DS_M / 2`` (exact:
+   :meth:`Terrain.max_height_within`).
    ``z(s) = B_w^3 M_{3w} f``: a moving max of half-width ``3w`` followed by three moving averages
    of half-width ``w``. Since ``B_w M_{(k+1)w} f >= M_{kw} f`` pointwise, ``z >= f`` (a piecewise
    cubic, C2 profile; no optimisation needed).
@@ -132,32 +133,6 @@ class ReferenceLimits:
     def ref_jerk_m_s3(self) -> float:
         """The per-axis jerk bound of the reference."""
         return self.authority * self.jerk_max_m_s3
-
-
-def max_height_within(terrain: Terrain, x_m: FloatArray, y_m: FloatArray, r_m: float) -> FloatArray:
-    """Exact max of the bilinear height over the squares ``|x' - x| <= r, |y' - y| <= r``.
-
-    The grid lines cut each square into rectangles on which H is bilinear, hence maximal at a
-    rectangle corner; those corners are the tensor grid of ``{x - r, x + r, grid lines between}``
-    and the same in y, so ``max = max_{a, b} H(cx_a, cy_b)`` (vectorised, a few ``height_at``).
-    """
-    x = np.asarray(x_m, dtype=np.float64)
-    y = np.asarray(y_m, dtype=np.float64)
-    r = max(float(r_m), 0.0)
-    cx = _candidates(x, r, terrain.origin_x_m, terrain.dx_m)
-    cy = _candidates(y, r, terrain.origin_y_m, terrain.dy_m)
-    out = np.full(x.shape, -np.inf)
-    for ax in cx:
-        for ay in cy:
-            out = np.maximum(out, terrain.height_at(ax, ay))
-    return out
-
-
-def _candidates(c: FloatArray, r: float, origin: float, step: float) -> list[FloatArray]:
-    lo, hi = c - r, c + r
-    first = np.ceil((lo - origin) / step)
-    lines = [np.minimum(origin + (first + k) * step, hi) for k in range(int(2 * r / step) + 1)]
-    return [lo, hi, *lines]
 
 
 def _box(values: FloatArray, half: int) -> FloatArray:
@@ -362,7 +337,7 @@ class Trajectory:
 
     def floor_z_m(self, x_m: FloatArray, y_m: FloatArray, tracking_bound_m: float) -> FloatArray:
         """``max H over the square of half-side tracking_bound + clearance`` (eq. 3.7's bound)."""
-        return max_height_within(self.terrain, x_m, y_m, tracking_bound_m) + self.clearance_m
+        return self.terrain.max_height_within(x_m, y_m, tracking_bound_m) + self.clearance_m
 
     def window(
         self, t0_s: float, dt_s: float, horizon: int, tracking_bound_m: float
@@ -452,7 +427,7 @@ def build_trajectory(
     xy = _smooth_xy(planned_xy, limits, no_fly, blocks)
     s = np.arange(xy.shape[0]) * (float(np.hypot(*np.diff(xy, axis=0).T).sum()) / (xy.shape[0] - 1))
     ds = float(s[1] - s[0])
-    floor = max_height_within(terrain, xy[:, 0], xy[:, 1], limits.tracking_bound_m + ds / 2)
+    floor = terrain.max_height_within(xy[:, 0], xy[:, 1], limits.tracking_bound_m + ds / 2)
     half_z = max(round(max(Z_SMOOTH_MIN_HALF_M, Z_SMOOTH_HALF_S * limits.speed_m_s) / ds), 1)
     z = _lift_above(floor + clearance_m, half_z) + Z_MARGIN_M
     geometry = CubicSpline(s, np.column_stack([xy, z]), axis=0)

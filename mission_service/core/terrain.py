@@ -98,7 +98,9 @@ class Terrain:
         y = np.asarray(y_m, dtype=np.float64)
         return np.asarray((x >= xmin) & (x <= xmax) & (y >= ymin) & (y <= ymax))
 
-    def cell_of(self, x_m: ArrayLike, y_m: ArrayLike) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    def cell_of(
+        self, x_m: ArrayLike, y_m: ArrayLike
+    ) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
         """The nearest cell centre ``(ix, iy)`` of each point, clamped to the grid."""
         fx = (np.asarray(x_m, dtype=np.float64) - self.origin_x_m) / self.dx_m
         fy = (np.asarray(y_m, dtype=np.float64) - self.origin_y_m) / self.dy_m
@@ -135,23 +137,25 @@ class Terrain:
         return np.asarray(out, dtype=np.float64)
 
     def max_height_within(self, x_m: ArrayLike, y_m: ArrayLike, radius_m: float) -> FloatArray:
-        """An upper bound of the bilinear height over the square of half-side ``radius_m``.
+        """Exact max of the bilinear height over the squares ``|x' - x| <= r, |y' - y| <= r``.
 
-        A bilinear patch takes its maximum at a corner, so the maximum over the square is at most
-        the highest cell value among the cells the square touches.
+        The grid lines cut each square into rectangles on which H is bilinear, hence maximal at a
+        rectangle corner; those corners are the tensor grid of ``{x - r, x + r, grid lines
+        between}`` and the same in y, so ``max = max_{a, b} H(cx_a, cy_b)`` (vectorised).
         """
-        x = np.atleast_1d(np.asarray(x_m, dtype=np.float64))
-        y = np.atleast_1d(np.asarray(y_m, dtype=np.float64))
+        x = np.asarray(x_m, dtype=np.float64)
+        y = np.asarray(y_m, dtype=np.float64)
         r = max(float(radius_m), 0.0)
-        ix_lo = np.clip(np.floor((x - r - self.origin_x_m) / self.dx_m), 0, self.nx - 1)
-        ix_hi = np.clip(np.ceil((x + r - self.origin_x_m) / self.dx_m), 0, self.nx - 1)
-        iy_lo = np.clip(np.floor((y - r - self.origin_y_m) / self.dy_m), 0, self.ny - 1)
-        iy_hi = np.clip(np.ceil((y + r - self.origin_y_m) / self.dy_m), 0, self.ny - 1)
-        out = np.empty(x.shape, dtype=np.float64)
-        h = self._filled_m
-        for k in range(x.size):
-            out.flat[k] = h[
-                int(iy_lo.flat[k]) : int(iy_hi.flat[k]) + 1,
-                int(ix_lo.flat[k]) : int(ix_hi.flat[k]) + 1,
-            ].max()
-        return out.reshape(np.shape(np.asarray(x_m)))
+        out = np.full(np.broadcast_shapes(x.shape, y.shape), -np.inf)
+        for ax in _corner_candidates(x, r, self.origin_x_m, self.dx_m):
+            for ay in _corner_candidates(y, r, self.origin_y_m, self.dy_m):
+                out = np.maximum(out, self.height_at(ax, ay))
+        return out
+
+
+def _corner_candidates(c: FloatArray, r: float, origin: float, step: float) -> list[FloatArray]:
+    """``c - r``, ``c + r`` and every grid line between them (clamped to ``c + r``)."""
+    lo, hi = c - r, c + r
+    first = np.ceil((lo - origin) / step)
+    lines = [np.minimum(origin + (first + k) * step, hi) for k in range(int(2 * r / step) + 1)]
+    return [lo, hi, *lines]

@@ -14,7 +14,6 @@ from mission_service.core.reference import (
     ReferenceLimits,
     Trajectory,
     build_trajectory,
-    max_height_within,
     polyline_distance_m,
 )
 from mission_service.core.terrain import Terrain
@@ -79,7 +78,7 @@ def test_max_height_within_is_the_bilinear_maximum_over_the_square() -> None:
     rng = np.random.default_rng(3)
     x = rng.uniform(-1.0, 50.0, 200)
     y = rng.uniform(-1.0, 50.0, 200)
-    got = max_height_within(TERRAIN, x, y, 0.3)
+    got = TERRAIN.max_height_within(x, y, 0.3)
     u = np.linspace(-0.3, 0.3, 61)
     gx = x[:, None, None] + u[None, :, None]
     gy = y[:, None, None] + u[None, None, :]
@@ -87,7 +86,6 @@ def test_max_height_within_is_the_bilinear_maximum_over_the_square() -> None:
     assert np.all(got >= brute - 1e-12)
     # the brute-force grid misses the max by at most slope * half its spacing
     assert np.all(got <= brute + 2.0 * 0.01)
-    assert np.all(got <= TERRAIN.max_height_within(x, y, 0.3) + 1e-12)
 
 
 def test_polyline_distance_matches_dense_sampling_of_the_segments() -> None:
@@ -145,7 +143,7 @@ def test_stays_in_the_corridor_and_above_the_bilinear_floor(
     )
     assert np.all(p[:, 2] >= TERRAIN.height_at(p[:, 0], p[:, 1]) + CLEARANCE_M)
     # and over the tracking bound, so that the vehicle, not only the reference, clears it
-    assert np.all(p[:, 2] >= max_height_within(TERRAIN, p[:, 0], p[:, 1], 0.3) + CLEARANCE_M)
+    assert np.all(p[:, 2] >= TERRAIN.max_height_within(p[:, 0], p[:, 1], 0.3) + CLEARANCE_M)
 
 
 def test_starts_and_ends_at_rest_then_holds_the_goal(
@@ -180,7 +178,7 @@ def test_window_rows_and_floor() -> None:
         axis=(1, 2)
     )
     assert np.all(win.floor_z_m >= brute + CLEARANCE_M - 1e-12)
-    assert np.all(win.floor_z_m <= TERRAIN.max_height_within(x, y, 0.3) + CLEARANCE_M + 1e-12)
+    assert np.all(win.floor_z_m <= brute + CLEARANCE_M + 2.0 * 0.015)
     assert np.all(win.position_m[:, 2] >= win.floor_z_m)
     late = traj.window(traj.t_end_s + 1.0, 0.1, 5, 0.3)
     np.testing.assert_allclose(late.position_m, np.tile(traj.goal_m, (6, 1)))

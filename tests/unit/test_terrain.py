@@ -500,11 +500,15 @@ def test_max_height_within_bounds_dense_samples(seed: int) -> None:
     bound = terrain.max_height_within(cx, cy, r)
     offsets = np.linspace(-r, r, 41)
     ox, oy = np.meshgrid(offsets, offsets)
+    # Exact, not just an upper bound: the dense grid misses the max by at most slope * spacing.
+    h = terrain.heights_m
+    slope = np.abs(np.diff(h, axis=1)).max() / 1.3 + np.abs(np.diff(h, axis=0)).max() / 0.7
+    spacing = offsets[1] - offsets[0]
     for k in range(cx.size):
         dense = terrain.height_at(cx[k] + ox, cy[k] + oy)
         assert bound[k] >= dense.max() - 1e-12
         # And the bound is a cell value (tight at least to the touched cells' max).
-        assert bound[k] in terrain.heights_m
+        assert bound[k] <= dense.max() + slope * spacing + 1e-12
 
 
 def test_terrain_rejects_bad_values() -> None:
