@@ -188,6 +188,8 @@ def load_config(path: Path, environ: Mapping[str, str] | None = None) -> Config:
         text = path.read_text(encoding="utf-8")
     except OSError as err:
         raise InputError(f"{path}: cannot read config: {err.strerror}") from None
+    except UnicodeDecodeError:
+        raise InputError(f"{path}: not a config file (not UTF-8 text)") from None
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
