@@ -17,7 +17,8 @@ from mission_service.types import Block, NoFlyZone, PlannedPath
 _COLOURS = ("tab:red", "tab:purple", "tab:blue", "tab:green", "tab:orange", "tab:brown")
 
 
-def _pyplot() -> Any:
+def pyplot() -> Any:
+    """``matplotlib.pyplot`` on the headless Agg backend (imported on first use)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -39,13 +40,16 @@ def draw_top_background(
         ax.figure.colorbar(cs, ax=ax, label="terrain height [m]")
     for z in zones:
         ax.add_patch(
-            _pyplot().Circle((z.x_m, z.y_m), z.radius_m, color="m", alpha=0.25, label="no-fly")
+            pyplot().Circle((z.x_m, z.y_m), z.radius_m, color="m", alpha=0.25, label="no-fly")
         )
         ax.plot(z.x_m, z.y_m, "m*", ms=10)
     for b in blocks:
         ax.add_patch(
-            _pyplot().Rectangle(
-                (b.xmin_m, b.ymin_m), b.xmax_m - b.xmin_m, b.ymax_m - b.ymin_m, color="tab:green",
+            pyplot().Rectangle(
+                (b.xmin_m, b.ymin_m),
+                b.xmax_m - b.xmin_m,
+                b.ymax_m - b.ymin_m,
+                color="tab:green",
                 alpha=0.6,
             )
         )
@@ -62,13 +66,19 @@ def plot_plans_top(
     blocks: Sequence[Block] = (),
 ) -> Path:
     """Fig. 6.2: one smallest-weighted path per alpha over the terrain contours."""
-    plt = _pyplot()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(7, 6))
     draw_top_background(ax, terrain, zones, blocks)
     for k, p in enumerate(paths):
         w = p.waypoints_m
-        ax.plot(w[:, 0], w[:, 1], "-", color=_COLOURS[k % len(_COLOURS)], lw=2,
-                label=f"alpha = {p.alpha:g} (cost {p.cost:.1f})")
+        ax.plot(
+            w[:, 0],
+            w[:, 1],
+            "-",
+            color=_COLOURS[k % len(_COLOURS)],
+            lw=2,
+            label=f"alpha = {p.alpha:g} (cost {p.cost:.1f})",
+        )
     if paths:
         w = paths[0].waypoints_m
         ax.plot(w[0, 0], w[0, 1], "r*", ms=14, label="start")
