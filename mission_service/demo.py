@@ -159,7 +159,7 @@ class ThreatScript:
 
     def close(self) -> None:
         for sub in self._subs:
-            sub.undeclare()
+            sub.undeclare()  # type: ignore[no-untyped-call]
         self._session.close()  # type: ignore[no-untyped-call]
 
 

@@ -64,8 +64,17 @@ def solve_request(route: RoutePlanner, req: PlanRequest) -> PlanResult:
     return PlanResult(req, path, trajectory, None, (t1 - t0) * 1e3, (t2 - t1) * 1e3)
 
 
-def _worker_main(conn: Connection, heights: Any, dx: float, dy: float, s: RouteSettings) -> None:
+def _worker_main(
+    conn: Connection,
+    heights: Any,
+    dx: float,
+    dy: float,
+    s: RouteSettings,
+    warmup: PlanRequest | None,
+) -> None:
     route = RoutePlanner(Terrain(heights_m=heights, dx_m=dx, dy_m=dy), s)
+    if warmup is not None:
+        solve_request(route, warmup)  # the first call pays for lazy imports and cold caches
     conn.send("ready")
     while True:
         try:
@@ -80,22 +89,37 @@ def _worker_main(conn: Connection, heights: Any, dx: float, dy: float, s: RouteS
 
 
 class PlannerWorker:
-    """Parent side: ``submit`` requests, ``poll`` answers; ``close`` stops the child."""
+    """Parent side: ``submit`` requests, ``poll`` answers; ``close`` stops the child.
 
-    def __init__(self, terrain: Terrain, settings: RouteSettings, start_timeout_s: float = 60.0):
+    ``warmup`` is solved once in the child before it reports ready (its answer is dropped), so
+    that the first real replan does not pay for the child's cold start.
+    """
+
+    def __init__(
+        self,
+        terrain: Terrain,
+        settings: RouteSettings,
+        *,
+        warmup: PlanRequest | None = None,
+        start_timeout_s: float = 60.0,
+    ) -> None:
         ctx = mp.get_context("spawn")
         self._conn, child = ctx.Pipe(duplex=True)
         self._proc = ctx.Process(
             target=_worker_main,
-            args=(child, terrain.heights_m, terrain.dx_m, terrain.dy_m, settings),
+            args=(child, terrain.heights_m, terrain.dx_m, terrain.dy_m, settings, warmup),
             name="mission-planner",
             daemon=True,
         )
         self._proc.start()
         child.close()
-        if not self._conn.poll(start_timeout_s) or self._conn.recv() != "ready":
+        try:
+            ready = self._conn.poll(start_timeout_s) and self._conn.recv() == "ready"
+        except (EOFError, OSError):
+            ready = False
+        if not ready:
             self.close()
-            raise RuntimeError("planner worker did not start")
+            raise RuntimeError(f"planner worker did not start (exit code {self._proc.exitcode})")
 
     def submit(self, request: PlanRequest) -> None:
         """Queue a request (never blocks the caller for long: requests are small)."""

@@ -77,6 +77,10 @@ LAND_BELOW_GROUND_M = 0.3
 """The landing reference ends this far below the terrain, so touchdown is certain."""
 BRAKE_LOOKAHEAD_S = 2.0
 MODE_CHANGE_GRACE_S = 1.5
+LEAD_MARGIN_S = 0.015
+"""A replan's switch time is now + lead: 1.5 x the worker's last plan + build time + this."""
+GIL_SWITCH_INTERVAL_S = 0.0005
+"""Python's default 5 ms hand-over would add up to 5 ms of jitter to the control thread."""
 
 
 def _idle_setpoint() -> AttitudeRateSetpoint:
@@ -110,8 +114,8 @@ class Shifted:
         w = self.source.window(t0_s - self.offset_s, dt_s, horizon, tracking_bound_m)
         return type(w)(t0_s, w.dt_s, w.position_m, w.velocity_m_s, w.acceleration_m_s2, w.floor_z_m)
 
-    def path_deviation_m(self, xy: FloatArray) -> float:
-        return self.source.path_deviation_m(xy)
+    def path_deviation_m(self, xy_m: FloatArray) -> FloatArray:
+        return self.source.path_deviation_m(xy_m)
 
 
 @dataclass
@@ -452,6 +456,7 @@ class MissionService:
         self._version = 0
         self._requests: dict[int, PlanRequest] = {}
         self._reported_switches = 0
+        self._lead_s = 0.05
         self._statustexts: deque[tuple[float, int, str]] = deque(maxlen=50)
         self.link: AutopilotLink | None = None
         self.bus: ZenohBus | None = None
@@ -593,8 +598,10 @@ class MissionService:
 
     def _initial_route(self, route: RoutePlanner, zones: tuple[NoFlyZone, ...]) -> Any:
         m = self.cfg.mission
+        tic = time.perf_counter()
         path = route.plan(m.start, m.goal, zones)
         trajectory = route.trajectory(path, zones)
+        self._update_lead(time.perf_counter() - tic)
         self._record_plan(0, "initial", path.waypoints_m.tolist(), None)
         return trajectory
 
@@ -664,7 +671,7 @@ class MissionService:
         in_track = loop.mission.phase is Phase.TRACK and loop.flying
         if in_track and loop.reference is not None:
             self._brake_if_entering(loop, zones, t)
-        lead = 0.05 + 0.002 * len(zones)
+        lead = self._lead_s
         initial = loop.current_reference_state(t + lead) if in_track else None
         start = (float(initial[0][0]), float(initial[0][1])) if initial else self.cfg.mission.start
         req = PlanRequest(
@@ -696,6 +703,7 @@ class MissionService:
     def _handle_results(self, loop: ControlLoop, results: list[PlanResult]) -> None:
         for res in results:
             req = res.request
+            self._update_lead((res.plan_ms + res.build_ms) / 1e3)
             if req.version != self._version:
                 continue  # superseded by a newer request
             if res.error is not None or res.trajectory is None or res.path is None:
@@ -722,10 +730,13 @@ class MissionService:
                 build_ms=res.build_ms,
             )
 
+    def _update_lead(self, work_s: float) -> None:
+        self._lead_s = 1.5 * work_s + LEAD_MARGIN_S
+
     def _replan_late(self, loop: ControlLoop, req: PlanRequest) -> None:
         assert self.worker is not None
-        lead = 2.0 * (self.now() - (req.t_switch_s - 0.05)) + 0.05
         t = self.now()
+        lead = max(self._lead_s, 2.0 * (t - req.received_s))
         initial = loop.current_reference_state(t + lead)
         self._version += 1
         again = PlanRequest(
@@ -779,11 +790,16 @@ class MissionService:
 
     def run(self) -> int:
         """Fly the mission; 0 when complete, 3 when it ended otherwise (reason logged)."""
+        sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
         try:
             return self._run()
         except MissionEndedError as err:
             self._say(f"mission ended: {err}")
             print(f"mission-service: {err}", file=sys.stderr)
+            return EXIT_MISSION_ENDED
+        except Exception as err:  # a bug or a broken adapter: say so, hand back, exit 3
+            log.exception("mission service failed")
+            print(f"mission-service: internal error: {type(err).__name__}: {err}", file=sys.stderr)
             return EXIT_MISSION_ENDED
         finally:
             self._shutdown()
@@ -799,7 +815,12 @@ class MissionService:
         )
         self.bus.start()
         route_ref = self._initial_route(route, ())
-        self.worker = PlannerWorker(self.setup.terrain, self.setup.route)
+        m = self.cfg.mission
+        p0, v0, a0, _ = route_ref.sample(route_ref.t0_s + 1.0)
+        warmup = PlanRequest(
+            0, "warmup", None, (float(p0[0]), float(p0[1])), m.goal, (), 1.0, (p0, v0, a0), 0.0
+        )
+        self.worker = PlannerWorker(self.setup.terrain, self.setup.route, warmup=warmup)
         link = self._start_link()
         loop = ControlLoop(self.setup, link, self.setup.controller(), self.clock, self.t_origin_s)
         self.loop = loop

@@ -75,7 +75,7 @@ class _RigidVehicle:
 
         def ground_down_m(north_m: float, east_m: float) -> float:
             h = float(terrain.height_at(home[0] + east_m, home[1] + north_m))
-            return -(h - home[2])
+            return -(h - float(home[2]))
 
         params = VehicleParams(hover_thrust=setup.cfg.vehicle.hover_thrust)
         start = QuadState(

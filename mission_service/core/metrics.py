@@ -12,6 +12,7 @@ from dataclasses import asdict, dataclass, fields
 from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 LOG_PHASES = ("takeoff", "track", "hold", "land")
 TRACKED_PHASES = ("track", "hold")
@@ -131,7 +132,7 @@ def summarize(
     rows: Sequence[LogRow],
     limits: Limits,
     *,
-    goal_xyz_m: Sequence[float],
+    goal_xyz_m: ArrayLike,
     goal_tolerance_m: float = 0.5,
     replans: Sequence[ReplanRecord] = (),
     threats: Sequence[ThreatRecord] = (),

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from mission_service.types import FloatArray, ReferenceWindow
 
@@ -41,7 +42,7 @@ class ReferenceSource(Protocol):
         self, t0_s: float, dt_s: float, horizon: int, tracking_bound_m: float
     ) -> ReferenceWindow: ...
 
-    def path_deviation_m(self, xy: FloatArray) -> float: ...
+    def path_deviation_m(self, xy_m: FloatArray) -> FloatArray: ...
 
 
 def _quintic(
@@ -88,7 +89,7 @@ class QuinticSegment:
         """Arrival time at ``end_m``."""
         return self.start_s + self.duration_s
 
-    def sample_many(self, ts: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    def sample_many(self, ts: ArrayLike) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
         """``(p, v, a, j)`` each ``(n, 3)`` at times ``ts``."""
         tau = np.clip(np.asarray(ts, dtype=np.float64) - self.start_s, 0.0, self.duration_s)
         p, v, a, j = _derivatives(self.coefficients, tau)
@@ -115,14 +116,14 @@ class QuinticSegment:
             floor = np.asarray(self.floor_z(p[:, 0], p[:, 1]), dtype=np.float64) + self.clearance_m
         return ReferenceWindow(t0_s, dt_s, p, v, a, floor)
 
-    def path_deviation_m(self, xy: FloatArray) -> float:
-        """Horizontal distance from the segment's straight line (start to end)."""
+    def path_deviation_m(self, xy_m: FloatArray) -> FloatArray:
+        """Horizontal distance from the segment's straight line, start to end (vectorised)."""
         p0 = self.coefficients[0, :2]
         d = self.end_m[:2] - p0
-        q = np.asarray(xy, dtype=np.float64)[:2] - p0
+        q = np.asarray(xy_m, dtype=np.float64)[..., :2] - p0
         n = float(d @ d)
-        s = 0.0 if n == 0.0 else min(max(float(q @ d) / n, 0.0), 1.0)
-        return float(np.linalg.norm(q - s * d))
+        s = np.zeros(q.shape[:-1]) if n == 0.0 else np.clip((q @ d) / n, 0.0, 1.0)
+        return np.asarray(np.linalg.norm(q - s[..., None] * d, axis=-1), dtype=np.float64)
 
 
 def quintic_to_rest(
