@@ -127,13 +127,14 @@ def test_log_only_report_without_summary(tmp_path: Path) -> None:
     assert inputs.limits.jerk_max_m_s3 == 70.0
 
 
-def test_missing_terrain_file_still_reports(tmp_path: Path) -> None:
+@pytest.mark.parametrize("threats", [True, False])
+def test_missing_terrain_file_still_reports(tmp_path: Path, threats: bool) -> None:
     log = _write_log(tmp_path, _helix_rows(n=80))
-    summary = _summary(terrain=str(tmp_path / "gone.npz"))
+    summary = _summary(terrain=str(tmp_path / "gone.npz"), threats=threats)
     (tmp_path / "summary.json").write_text(json.dumps(summary), encoding="utf-8")
     assert load_report_inputs(log).terrain is None
     written = write_report(log, tmp_path / "r", dpi=DPI)
-    _assert_pngs(written, tmp_path / "r", ALWAYS + THREAT_FIGS)
+    _assert_pngs(written, tmp_path / "r", ALWAYS + (THREAT_FIGS if threats else []))
 
 
 def _replace_cell(log: Path, column: str, value: str) -> None:
