@@ -156,10 +156,11 @@ def test_offboard_refused_without_stream_accepted_with_one_lockstep(gcs: Gcs) ->
 def test_offboard_loss_failsafe_lands_with_statustext(gcs: Gcs) -> None:
     with _stub(gcs, speed=4.0):
         gcs.wait("HEARTBEAT")
-        deadline = time.monotonic() + 0.5  # >= 2 s of sim time at 25 Hz (sim)
-        while time.monotonic() < deadline:
+        sim_ms = 0
+        while sim_ms < 1500:  # stream for 1.5 s of sim time, whatever the machine's load
             gcs.setpoint()
-            time.sleep(0.01)  # paces the stream: 100 Hz wall = 25 Hz sim
+            for msg in gcs.messages(0.01):  # paces the stream: ~25 Hz of sim time at speed 4
+                sim_ms = max(sim_ms, getattr(msg, "time_boot_ms", 0))
         gcs.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
         gcs.command(mavlink.MAV_CMD_DO_SET_MODE, CUSTOM, 6)
         assert gcs.ack(mavlink.MAV_CMD_DO_SET_MODE).result == mavlink.MAV_RESULT_ACCEPTED
