@@ -76,6 +76,8 @@ def read_flight_log(path: Path) -> list[LogRow]:
             return list(_parse_rows(csv.DictReader(f), path))
     except OSError as err:
         raise InputError(f"{path}: cannot read flight log: {err.strerror}") from None
+    except (UnicodeDecodeError, csv.Error):
+        raise InputError(f"{path}: not a flight log (not CSV text)") from None
 
 
 def _parse_rows(reader: csv.DictReader[str], path: Path) -> Iterator[LogRow]:
