@@ -36,7 +36,12 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike
 
-from mission_service.core.rotations import attitude_error, matrix_to_quat, quat_to_matrix
+from mission_service.core.rotations import (
+    attitude_error,
+    cross,
+    matrix_to_quat,
+    quat_to_matrix,
+)
 from mission_service.types import GRAVITY_M_S2, AttitudeRateSetpoint, FloatArray
 
 _E_Z = np.array([0.0, 0.0, 1.0])
@@ -138,10 +143,10 @@ def attitude_rate_setpoint(
     z_b = t / f
     x_c = np.array([math.cos(yaw_rad), math.sin(yaw_rad), 0.0])
     y_c = np.array([-math.sin(yaw_rad), math.cos(yaw_rad), 0.0])
-    yz = np.cross(y_c, z_b)
+    yz = cross(y_c, z_b)
     yz_norm = float(np.linalg.norm(yz))  # >= z_b[2] > 0 since t_z >= f_min
     x_b = yz / yz_norm
-    y_b = np.cross(z_b, x_b)
+    y_b = cross(z_b, x_b)
     U_d = np.column_stack([x_b, y_b, z_b])
 
     h = (jerk - float(z_b @ jerk) * z_b) / f

@@ -78,7 +78,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import osqp
@@ -235,6 +235,27 @@ class MpcOutput:
     floor_slack_m: float
     floor_margin_m: float
     fallback: bool
+
+
+_OSQP_INFTY = float(osqp.constant("OSQP_INFTY"))
+
+
+def _update_and_solve(
+    solver: osqp.OSQP, q: FloatArray, lo: FloatArray, hi: FloatArray
+) -> tuple[FloatArray, Any]:
+    """``update(q, l, u)`` + ``solve()`` on OSQP's extension object, without the wrapper's
+    per-call bookkeeping (an ``importlib`` constant lookup in ``update``, two namespaces built in
+    ``solve``: together more than the solve itself for this size). Same semantics: bounds are
+    clipped to OSQP's infinity, the solution is copied out, ``info`` has ``status_val``,
+    ``status``, ``iter`` and ``run_time``."""
+    ext = getattr(solver, "_solver", None)
+    if ext is None:  # another osqp layout: the public API
+        solver.update(q=q, l=lo, u=hi)
+        res = solver.solve(raise_error=False)
+        return np.asarray(res.x), res.info
+    ext.update_data_vec(q=q, l=np.maximum(lo, -_OSQP_INFTY), u=np.minimum(hi, _OSQP_INFTY))
+    ext.solve()
+    return np.array(ext.solution.x), ext.info
 
 
 def model_matrices(dt_s: float) -> tuple[FloatArray, FloatArray]:
@@ -432,26 +453,23 @@ class MpcTracker:
             ]
             q, lo, hi = (np.concatenate([part[i] for part in parts]) for i in range(3))
             try:
-                group.solver.update(q=q, l=lo, u=hi)
-                res = group.solver.solve(raise_error=False)
+                x, info = _update_and_solve(group.solver, q, lo, hi)
             except Exception as err:  # any solver error becomes the fallback
                 return self._fallback(
                     x0, a_cmd, d, floor, f"osqp error: {err}", iterations, solve_us
                 )
-            iterations += int(res.info.iter)
-            solve_us += float(res.info.run_time) * 1.0e6
-            status_val = osqp.SolverStatus(res.info.status_val)
-            statuses.append(str(res.info.status))
+            iterations += int(info.iter)
+            solve_us += float(info.run_time) * 1.0e6
+            status_val = osqp.SolverStatus(info.status_val)
+            statuses.append(str(info.status))
             usable = status_val == osqp.SolverStatus.OSQP_SOLVED or (
                 status_val in _ACCEPTABLE_WITH_CHECK
-                and _violation(group.C, res.x, lo, hi) <= p.violation_tol
+                and _violation(group.C, x, lo, hi) <= p.violation_tol
             )
             if not usable:
-                return self._fallback(
-                    x0, a_cmd, d, floor, str(res.info.status), iterations, solve_us
-                )
+                return self._fallback(x0, a_cmd, d, floor, str(info.status), iterations, solve_us)
             for ax, off in zip(group.axes, group.offsets, strict=True):
-                jerks[:, ax] = res.x[off : off + n]
+                jerks[:, ax] = x[off : off + n]
         jerks = np.clip(jerks, -1.0, 1.0) * p.jerk_max_m_s3
         status = statuses[0] if len(set(statuses)) == 1 else "/".join(statuses)
         return self._output(x0, a_cmd, jerks, floor, status, iterations, solve_us, False)

@@ -40,7 +40,7 @@ Pure: no clock, no I/O. Sampling is a spline evaluation (vectorised, no loop ove
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -296,6 +296,12 @@ class Trajectory:
     clearance_m: float
     time_stretch: float
     """The uniform stretch of step 4 (1.0 when the limits held on the first try)."""
+    floor_times_s: FloatArray
+    floor_table_m: FloatArray
+    """The floor under the reference on a time grid (local time), for ``floor_bound_m``: each value
+    is taken with the bound widened by the largest step between grid samples, so the linear
+    interpolation between two samples never falls below the floor of any point between them."""
+    floor_bound_m: float
 
     @property
     def t_end_s(self) -> float:
@@ -351,8 +357,13 @@ class Trajectory:
             position_m=p,
             velocity_m_s=v,
             acceleration_m_s2=a,
-            floor_z_m=self.floor_z_m(p[:, 0], p[:, 1], tracking_bound_m),
+            floor_z_m=self._floor_at(ts, p, tracking_bound_m),
         )
+
+    def _floor_at(self, ts: FloatArray, p: FloatArray, tracking_bound_m: float) -> FloatArray:
+        if tracking_bound_m > self.floor_bound_m:
+            return self.floor_z_m(p[:, 0], p[:, 1], tracking_bound_m)
+        return np.interp(ts - self.t0_s, self.floor_times_s, self.floor_table_m)
 
     def path_deviation_m(self, xy_m: FloatArray) -> FloatArray:
         """Horizontal distance of points ``(2,)`` or ``(M, 2)`` from the planned polyline."""
@@ -466,8 +477,9 @@ def build_trajectory(
     if initial is not None:
         blend_s, coeffs = _choose_blend(spline, duration, initial, limits)
         duration = max(duration, blend_s)
-    return Trajectory(
-        t0_s=t0_s,
+    floor_times = np.arange(0.0, duration + DT_TABLE_S, DT_TABLE_S)
+    partial = Trajectory(
+        t0_s=0.0,
         duration_s=duration,
         spline=spline,
         blend_s=blend_s,
@@ -476,6 +488,18 @@ def build_trajectory(
         terrain=terrain,
         clearance_m=clearance_m,
         time_stretch=stretch,
+        floor_times_s=floor_times,
+        floor_table_m=np.zeros_like(floor_times),
+        floor_bound_m=-1.0,
+    )
+    grid_p = partial.sample_many(floor_times)[0]
+    step = float(np.linalg.norm(np.diff(grid_p, axis=0), axis=1).max(initial=0.0))
+    floor_table = partial.floor_z_m(grid_p[:, 0], grid_p[:, 1], limits.tracking_bound_m + step)
+    return replace(
+        partial,
+        t0_s=t0_s,
+        floor_table_m=floor_table,
+        floor_bound_m=limits.tracking_bound_m,
     )
 
 

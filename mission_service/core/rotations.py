@@ -21,13 +21,22 @@ def _f64(a: ArrayLike) -> FloatArray:
     return np.asarray(a, dtype=np.float64)
 
 
+def cross(a: ArrayLike, b: ArrayLike) -> FloatArray:
+    """``a x b`` over the last axis (broadcasting); component formulas, a fraction of
+    ``np.cross``'s cost on the single vectors of the control loop."""
+    a, b = _f64(a), _f64(b)
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+
+
 def quat_multiply(p: ArrayLike, q: ArrayLike) -> FloatArray:
     """Hamilton product ``p q``: ``(pw qw - pv.qv, pw qv + qw pv + pv x qv)``."""
     p_, q_ = _f64(p), _f64(q)
     pw, pv = p_[..., :1], p_[..., 1:]
     qw, qv = q_[..., :1], q_[..., 1:]
     w = pw * qw - np.sum(pv * qv, axis=-1, keepdims=True)
-    v = pw * qv + qw * pv + np.cross(pv, qv)
+    v = pw * qv + qw * pv + cross(pv, qv)
     return np.concatenate([w, v], axis=-1)
 
 
@@ -92,8 +101,8 @@ def rotate_vector(q: ArrayLike, v: ArrayLike) -> FloatArray:
     """``q v q*`` for a unit quaternion: ``v + 2 w (u x v) + 2 u x (u x v)``, ``u = (x, y, z)``."""
     q_, v_ = quat_normalize(q), _f64(v)
     w, u = q_[..., :1], q_[..., 1:]
-    uv = np.cross(u, v_)
-    return v_ + 2.0 * w * uv + 2.0 * np.cross(u, uv)
+    uv = cross(u, v_)
+    return v_ + 2.0 * w * uv + 2.0 * cross(u, uv)
 
 
 def quat_from_yaw(yaw_rad: ArrayLike) -> FloatArray:

@@ -20,7 +20,7 @@ def fractal_terrain(
     relief_m: float = 10.0,
     beta: float = 3.6,
 ) -> Terrain:
-    """A ``size`` x ``size`` fractal terrain with cell size ``cell_m``; the same seed, the same grid."""
+    """A ``size`` x ``size`` fractal terrain with cell ``cell_m``; the same seed, the same grid."""
     if size < 2:
         raise ValueError("terrain size must be at least 2")
     rng = np.random.default_rng(seed)

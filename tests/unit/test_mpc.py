@@ -6,11 +6,11 @@ import itertools
 import math
 
 import numpy as np
-import osqp
 import pytest
 import scipy.linalg
 import scipy.optimize
 
+import mission_service.core.mpc as mpc_module
 from mission_service.config import Config
 from mission_service.core.estimator import DisturbanceObserver
 from mission_service.core.mpc import MpcInput, MpcParams, MpcTracker
@@ -280,10 +280,11 @@ def test_max_iter_one_falls_back_without_raising() -> None:
 def test_solver_exception_falls_back(monkeypatch: pytest.MonkeyPatch) -> None:
     tracker = MpcTracker(MpcParams())
 
-    def boom(self: osqp.OSQP, raise_error: bool = False) -> None:
+    def boom(*args: object) -> None:
         raise RuntimeError("solver exploded")
 
-    monkeypatch.setattr(osqp.OSQP, "solve", boom)
+    # The tracker's one call into OSQP (update + solve on the extension object).
+    monkeypatch.setattr(mpc_module, "_update_and_solve", boom)
     z = np.zeros((NP + 1, 3))
     win = ReferenceWindow(0.0, DT, z.copy(), z.copy(), z.copy(), np.zeros(NP + 1))
     out = tracker.step(MpcInput(np.ones(3), np.ones(3), np.zeros(3)), win)
