@@ -84,6 +84,19 @@ class MavlinkConfig(_Section):
     component_id: int = Field(default=191, ge=1, le=255)
     autopilot: Literal["px4", "ardupilot"] = "px4"
     connect_timeout_s: float = Field(default=30.0, gt=0.0)
+    state_timeout_s: float = Field(default=0.3, gt=0.0)
+    """A telemetry gap shorter than this is bridged on the model's prediction."""
+    link_loss_s: float = Field(default=0.5, gt=0.0)
+    """A gap longer than this stops the setpoint stream (the autopilot's failsafe takes over)."""
+    resume_after_link_loss: bool = False
+    """When the link returns: re-enter offboard and resume from where the vehicle is (True) or
+    stay passive (False)."""
+    signing_key_file: Path | None = None
+    """MAVLink 2 signing: a file holding the 32-byte secret (raw, or 64 hex digits)."""
+    signing_key_env: str | None = None
+    """... or the name of an environment variable holding the 64 hex digits."""
+    require_signing: bool = False
+    """Drop (and count) every unsigned or wrongly signed incoming message."""
 
 
 class ZenohConfig(_Section):
@@ -96,6 +109,12 @@ class ZenohConfig(_Section):
     max_radius_m: float = Field(default=100.0, gt=0.0)
     allow_non_loopback: bool = False
     """Listening beyond 127.0.0.1 must be asked for explicitly (Zenoh's default is everywhere)."""
+    config_file: Path | None = None
+    """A full Zenoh JSON5 config (TLS, user/password, access control) used instead of the
+    fields above; the loopback rule still applies to its listen endpoints."""
+    threat_hmac_key_file: Path | None = None
+    """Threat reports must carry a valid HMAC-SHA256 (hex, field ``hmac``) under this key."""
+    threat_hmac_key_env: str | None = None
 
 
 class Config(_Section):
@@ -151,13 +170,22 @@ def _apply_env(data: dict[str, Any], environ: Mapping[str, str]) -> dict[str, An
     return out
 
 
+_PATH_KEYS = {
+    "mission": ("terrain", "obstacles"),
+    "mavlink": ("signing_key_file",),
+    "zenoh": ("config_file", "threat_hmac_key_file"),
+}
+
+
 def _resolve_paths(data: dict[str, Any], base: Path) -> dict[str, Any]:
-    mission = data.get("mission")
-    if isinstance(mission, dict):
-        for key in ("terrain", "obstacles"):
-            value = mission.get(key)
+    for section, keys in _PATH_KEYS.items():
+        table = data.get(section)
+        if not isinstance(table, dict):
+            continue
+        for key in keys:
+            value = table.get(key)
             if isinstance(value, str) and value and not Path(value).is_absolute():
-                mission[key] = str((base / value).resolve())
+                table[key] = str((base / value).resolve())
     return data
 
 

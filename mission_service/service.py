@@ -25,7 +25,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from types import FrameType
 from typing import Any
@@ -958,6 +958,7 @@ class MissionService:
             replans=self.replans,
             threats=self.threat_records,
             extra={
+                "limits": asdict(self.setup.log_limits),
                 "loop": loop.stats.summary() if loop else {},
                 "events": self.events,
                 "plans": self.plans,

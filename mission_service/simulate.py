@@ -10,7 +10,7 @@ as the daemon would send them.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from typing import Any, Literal
 
 import numpy as np
@@ -197,6 +197,7 @@ def run_offline(cfg: Config, model: Model = "ideal") -> OfflineResult:
         setup.log_limits,
         goal_xyz_m=goal,
         extra={
+            "limits": asdict(setup.log_limits),
             "model": model,
             "plan": {"cost": path.cost, "length_m": path.length_m, "nodes": len(path.waypoints_m)},
             "plans": [{"version": 0, "reason": "initial", "waypoints": path.waypoints_m.tolist()}],

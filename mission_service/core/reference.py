@@ -360,10 +360,11 @@ class Trajectory:
             floor_z_m=self._floor_at(ts, p, tracking_bound_m),
         )
 
-    def _floor_at(self, ts: FloatArray, p: FloatArray, tracking_bound_m: float) -> FloatArray:
+    def _floor_at(self, ts: ArrayLike, p: FloatArray, tracking_bound_m: float) -> FloatArray:
         if tracking_bound_m > self.floor_bound_m:
             return self.floor_z_m(p[:, 0], p[:, 1], tracking_bound_m)
-        return np.interp(ts - self.t0_s, self.floor_times_s, self.floor_table_m)
+        local = np.asarray(ts, dtype=np.float64) - self.t0_s
+        return np.interp(local, self.floor_times_s, self.floor_table_m)
 
     def path_deviation_m(self, xy_m: FloatArray) -> FloatArray:
         """Horizontal distance of points ``(2,)`` or ``(M, 2)`` from the planned polyline."""
