@@ -17,6 +17,8 @@ from typing import Any, NoReturn
 from mission_service.errors import InputError
 
 EXIT_INPUT = 2
+MAX_GENERATED_CELLS = 4096
+"""Largest ``terrain generate --size`` (its spectral synthesis holds n^2 complex numbers)."""
 
 
 class _Parser(argparse.ArgumentParser):
@@ -99,7 +101,12 @@ def _cmd_plan(args: argparse.Namespace) -> int:
     if args.json == "-":
         print(json.dumps(doc))
     elif args.json:
-        Path(args.json).write_text(json.dumps(doc, indent=1) + "\n", encoding="utf-8")
+        out = Path(args.json)
+        try:
+            out.parent.mkdir(parents=True, exist_ok=True)
+            out.write_text(json.dumps(doc, indent=1) + "\n", encoding="utf-8")
+        except OSError as err:
+            raise InputError(f"--json: cannot write '{out}': {err.strerror}") from None
     if args.png:
         from mission_service.plots import plot_plans_top
 
@@ -118,15 +125,15 @@ def _cmd_terrain_generate(args: argparse.Namespace) -> int:
 
     from mission_service.core.terrain_gen import fractal_terrain
 
-    if args.size < 2:
-        raise InputError("--size: must be at least 2")
+    if not 2 <= args.size <= MAX_GENERATED_CELLS:
+        raise InputError(f"--size: must be between 2 and {MAX_GENERATED_CELLS}")
     if args.cell_m <= 0:
         raise InputError("--cell-m: must be positive")
-    terrain = fractal_terrain(args.size, args.seed, cell_m=args.cell_m, relief_m=args.relief_m)
     out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
     if out.suffix.lower() != ".npz":
         raise InputError(f"--out: '{out}' must end in .npz")
+    terrain = fractal_terrain(args.size, args.seed, cell_m=args.cell_m, relief_m=args.relief_m)
+    out.parent.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(out, elevation=terrain.heights_m, dx=terrain.dx_m, dy=terrain.dy_m)
     print(f"wrote {out}: {args.size} x {args.size} cells of {args.cell_m} m, seed {args.seed}")
     return 0
