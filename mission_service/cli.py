@@ -91,7 +91,7 @@ def _cmd_plan(args: argparse.Namespace) -> int:
             planner = GridPlanner(terrain, alpha, blocks)
             t0 = time.perf_counter()
             path = planner.plan(
-                (sx, sy), (gx, gy), no_fly=zones, clearance_m=args.clearance_m, snap="exact"
+                (sx, sy), (gx, gy), no_fly=zones, clearance_m=args.clearance_m
             )
             plans.append((path, (time.perf_counter() - t0) * 1e3))
     docs = [_plan_document(p, ms) for p, ms in plans]

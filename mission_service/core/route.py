@@ -41,13 +41,14 @@ class RoutePlanner:
         *,
         from_vehicle: bool = False,
     ) -> PlannedPath:
-        """The minimum-cost path; ``from_vehicle`` snaps the start to the nearest valid node."""
+        """The minimum-cost path; ``from_vehicle`` snaps the start (never the goal) to the nearest
+        valid node."""
         return self._grid.plan(
             start_xy,
             goal_xy,
             no_fly=no_fly,
             clearance_m=self.settings.clearance_m,
-            snap="nearest_valid" if from_vehicle else "exact",
+            start_snap="nearest_valid" if from_vehicle else "exact",
         )
 
     def trajectory(

@@ -274,12 +274,20 @@ def test_nearest_valid_snaps_to_the_closest_kept_node() -> None:
             if math.hypot(ix * 1.5 - zone.x_m, iy * 0.75 - zone.y_m) >= zone.radius_m
         ]
         best = min(kept, key=lambda c: (c[0] * 1.5 - start[0]) ** 2 + (c[1] * 0.75 - start[1]) ** 2)
-        path = planner.plan(start, (15.0, 6.0), no_fly=[zone], snap="nearest_valid")
+        path = planner.plan(start, (15.0, 6.0), no_fly=[zone], start_snap="nearest_valid")
         assert path.nodes is not None
         assert tuple(path.nodes[0]) == best
         assert tuple(path.nodes[-1]) == (10, 8)
     with pytest.raises(NoPathError, match="start"):
-        planner.plan((6.2, 3.1), (15.0, 6.0), no_fly=[zone], snap="exact")
+        planner.plan((6.2, 3.1), (15.0, 6.0), no_fly=[zone], start_snap="exact")
+
+
+def test_a_goal_under_a_zone_is_unreachable_even_when_replanning_from_the_vehicle() -> None:
+    t = Terrain(heights_m=np.zeros((10, 12)), dx_m=1.0, dy_m=1.0)
+    planner = GridPlanner(t, 1.0)
+    zone = NoFlyZone(10.0, 8.0, 2.5)
+    with pytest.raises(NoPathError, match="goal"):
+        planner.plan((1.0, 1.0), (10.0, 8.0), no_fly=[zone], start_snap="nearest_valid")
 
 
 def test_start_equal_to_goal_is_a_single_node() -> None:

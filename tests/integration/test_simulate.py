@@ -1,0 +1,99 @@
+"""``simulate`` on the bundled mission: every constraint on every row, against oracles here.
+
+The bounds are recomputed in this file from Table 3.1 and the thrust limit (3.2); the corridor is
+the horizontal distance from the planned polyline computed here segment by segment.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mission_service.config import Config, load_config
+from mission_service.core.metrics import LogRow
+from mission_service.mission_setup import load_mission
+from mission_service.simulate import OfflineResult, run_offline
+from mission_service.types import GRAVITY_M_S2
+
+pytestmark = pytest.mark.slow
+CONFIG = Path(__file__).resolve().parents[2] / "configs" / "default.toml"
+
+
+def _config(**mission: float) -> Config:
+    env = {f"MISSION_MISSION__{k.upper()}": str(v) for k, v in mission.items()}
+    return load_config(CONFIG, environ=env)
+
+
+def _distance_to_polyline(xy: np.ndarray, poly: np.ndarray) -> float:
+    best = math.inf
+    for a, b in zip(poly[:-1], poly[1:], strict=True):
+        ab = b - a
+        u = min(max(float((xy - a) @ ab) / float(ab @ ab), 0.0), 1.0)
+        best = min(best, float(np.linalg.norm(xy - a - u * ab)))
+    return best
+
+
+def _tracked(rows: list[LogRow]) -> list[LogRow]:
+    return [r for r in rows if r.phase in ("track", "hold")]
+
+
+def _check_every_row(result: OfflineResult, cfg: Config) -> None:
+    rows = result.rows
+    terrain = load_mission(cfg).terrain
+    g, f_max = GRAVITY_M_S2, GRAVITY_M_S2 / cfg.vehicle.hover_thrust
+    for r in rows:
+        assert max(abs(r.jx), abs(r.jy), abs(r.jz)) <= 70.0 + 1e-6  # (3.4)
+        assert max(abs(r.ax), abs(r.ay)) <= 20.0 + 1e-6  # (3.6)
+        assert r.az >= 5.0 - g - 1e-6  # f_min - g (3.6)
+        thrust = math.sqrt(r.ax**2 + r.ay**2 + (r.az + g) ** 2)
+        assert 5.0 - 1e-6 <= thrust <= f_max + 1e-6  # (3.2)
+        assert 0.0 <= r.thrust <= 1.0
+        assert r.z >= float(terrain.height_at(r.x, r.y)) + cfg.mission.clearance_m - 0.1  # (3.7)
+        assert math.isfinite(r.solve_us)
+    poly = result.path.waypoints_m[:, :2]
+    deviation = max(_distance_to_polyline(np.array([r.x, r.y]), poly) for r in _tracked(rows))
+    assert deviation <= 0.5, f"flown track {deviation:.3f} m from the planned path"
+    first, last = rows[0], rows[-1]
+    assert math.hypot(first.vx, first.vy) < 1e-9 and abs(first.vz) < 1e-9
+    assert math.dist((first.x, first.y), poly[0]) < 0.35
+    assert math.dist((last.x, last.y), poly[-1]) < 0.35
+    assert math.sqrt(last.vx**2 + last.vy**2 + last.vz**2) < 0.05
+    assert last.phase == "hold"
+
+
+def _errors(rows: list[LogRow]) -> tuple[float, float]:
+    e = np.array([math.dist((r.x, r.y, r.z), (r.ref_x, r.ref_y, r.ref_z)) for r in _tracked(rows)])
+    return float(e.max()), float(np.sqrt(np.mean(e**2)))
+
+
+def test_ideal_model_at_2_m_s_tracks_within_a_tenth_of_a_metre() -> None:
+    cfg = _config()
+    result = run_offline(cfg, "ideal")
+    _check_every_row(result, cfg)
+    max_err, rms = _errors(result.rows)
+    assert max_err <= 0.10 and rms <= 0.04, (max_err, rms)
+    assert result.summary["reached_goal"] is True
+    assert result.summary["constraint_violations"] == 0
+
+
+def test_ideal_model_at_5_m_s() -> None:
+    cfg = _config(speed_m_s=5.0)
+    result = run_offline(cfg, "ideal")
+    _check_every_row(result, cfg)
+    max_err, _ = _errors(result.rows)
+    assert max_err <= 0.25, max_err
+    speeds = [math.hypot(r.vx, r.vy) for r in result.rows]
+    assert max(speeds) > 2.5  # it really flies faster than the 2 m/s mission
+
+
+def test_rigid_model_with_the_stub_physics_and_frame_conversion() -> None:
+    cfg = _config()
+    result = run_offline(cfg, "rigid")
+    _check_every_row(result, cfg)
+    max_err, _ = _errors(result.rows)
+    assert max_err <= 0.4, max_err
+    terrain = load_mission(cfg).terrain
+    assert min(r.z - float(terrain.height_at(r.x, r.y)) for r in result.rows) > 0.0
