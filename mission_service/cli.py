@@ -90,9 +90,7 @@ def _cmd_plan(args: argparse.Namespace) -> int:
         for alpha in alphas:
             planner = GridPlanner(terrain, alpha, blocks)
             t0 = time.perf_counter()
-            path = planner.plan(
-                (sx, sy), (gx, gy), no_fly=zones, clearance_m=args.clearance_m
-            )
+            path = planner.plan((sx, sy), (gx, gy), no_fly=zones, clearance_m=args.clearance_m)
             plans.append((path, (time.perf_counter() - t0) * 1e3))
     docs = [_plan_document(p, ms) for p, ms in plans]
     doc = dict(docs[0])
