@@ -6,6 +6,7 @@ the horizontal distance from the planned polyline computed here segment by segme
 
 from __future__ import annotations
 
+import itertools
 import math
 from pathlib import Path
 
@@ -29,7 +30,7 @@ def _config(**mission: float) -> Config:
 
 def _distance_to_polyline(xy: np.ndarray, poly: np.ndarray) -> float:
     best = math.inf
-    for a, b in zip(poly[:-1], poly[1:], strict=True):
+    for a, b in itertools.pairwise(poly):
         ab = b - a
         u = min(max(float((xy - a) @ ab) / float(ab @ ab), 0.0), 1.0)
         best = min(best, float(np.linalg.norm(xy - a - u * ab)))
