@@ -203,9 +203,11 @@ def _cmd_threat_remove(args: argparse.Namespace) -> int:
 
 
 def _cmd_report(args: argparse.Namespace) -> int:
-    from mission_service.report import write_report
+    from mission_service.report import write_guidance_figures, write_report
 
     written = write_report(Path(args.log), Path(args.out))
+    if not args.skip_guidance:
+        written += write_guidance_figures(Path(args.out))
     for p in written:
         print(p)
     return 0
@@ -276,6 +278,9 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser("report", help="plots of a flight log")
     r.add_argument("log")
     r.add_argument("--out", default="out/report")
+    r.add_argument(
+        "--skip-guidance", action="store_true", help="leave out the VTP/NLGL Figs. 4.2-4.6"
+    )
     r.set_defaults(func=_cmd_report)
     return parser
 
