@@ -4,12 +4,16 @@ Positions are local to the autopilot's origin: ``--start X,Y[,Z]`` in ENU metres
 height above the origin; without Z, or with Z below the ground there, it rests on the ground).
 With ``--terrain PATH --home X,Y`` the origin is the terrain point ``home`` (world ENU) and the
 ground under local ``(n, e)`` is ``d = -(H(home + (e, n)) - H(home))``; else the ground is d = 0.
+MAVLink 2 signing: ``--signing-key-file F`` (64 hex digits or 32 raw bytes) or
+``--signing-key-env VAR`` (64 hex digits) signs everything sent and drops badly signed messages;
+``--require-signing`` drops unsigned ones too. The key is never printed.
 Bad input exits 2 with one line on stderr; SIGINT / SIGTERM stop it cleanly (exit 0).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import sys
 from collections.abc import Sequence
@@ -18,6 +22,7 @@ from types import FrameType
 
 import numpy as np
 
+from mission_service.adapters.signing import MAVLINK_KEY_BYTES, load_key
 from mission_service.adapters.terrain_files import load_terrain
 from mission_service.core.terrain import Terrain
 from mission_service.errors import InputError
@@ -67,11 +72,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--wind", default="0,0,0", help="N,E,D constant wind, m/s")
     p.add_argument("--drag", type=float, default=0.05, help="linear drag, 1/s")
     p.add_argument("--system-id", type=int, default=1)
+    key = p.add_mutually_exclusive_group()
+    key.add_argument("--signing-key-file", type=Path, help="MAVLink 2 signing key file")
+    key.add_argument("--signing-key-env", metavar="VAR", help="variable holding the key (hex)")
+    p.add_argument("--require-signing", action="store_true", help="drop unsigned messages")
     return p
 
 
 def build_link(args: argparse.Namespace) -> SitlLink:
     """The simulator, autopilot and link the arguments describe; InputError on bad input."""
+    key = load_key(
+        args.signing_key_file,
+        args.signing_key_env,
+        os.environ,
+        labels=("--signing-key-file", "--signing-key-env"),
+        min_bytes=MAVLINK_KEY_BYTES,
+        exact=True,
+    )
+    if args.require_signing and key is None:
+        raise InputError("--require-signing needs --signing-key-file or --signing-key-env")
     wind = _floats("--wind", args.wind, (3,))
     try:
         params = VehicleParams(
@@ -107,6 +126,8 @@ def build_link(args: argparse.Namespace) -> SitlLink:
             speed=args.speed,
             lockstep_rate_hz=args.lockstep_rate_hz if args.lockstep else None,
             log_path=args.log,
+            signing_key=None if key is None else key.value,
+            require_signing=args.require_signing,
         )
     except (ValueError, OSError) as err:
         raise InputError(str(err)) from None

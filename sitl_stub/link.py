@@ -5,6 +5,11 @@ global dialect state); garbage is counted (SYS_STATUS ``errors_comm``), never fa
 messages from the vehicle's own system id (any component) or a ground station (255) are obeyed;
 others are counted (``errors_count2``). Refused setpoints are in ``errors_count1``.
 
+MAVLink 2 signing (``signing_key``, 32 bytes): everything sent is signed; an incoming message
+with a bad signature (wrong key, tampered, replayed or stale timestamp) is dropped, and so is an
+unsigned one when ``require_signing``. Both are counted in SYS_STATUS ``errors_count3`` and
+:attr:`SitlLink.signature_counters`, never obeyed, and never latch the reply address.
+
 Time: ``speed`` > 0 runs the fixed physics steps against the wall clock scaled by ``speed``
 (1 = real time). Lock-step (``lockstep_rate_hz`` set): physics only advances when told; every
 obeyed SET_ATTITUDE_TARGET is applied and then advances the sim by ``1 / lockstep_rate_hz`` s
@@ -32,6 +37,12 @@ from typing import IO, Any
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
+from mission_service.adapters.signing import (
+    SignatureCounters,
+    SignaturePolicy,
+    enable_signing,
+    is_signature_rejection,
+)
 from sitl_stub.autopilot import (
     DEFAULT_STREAMS_S,
     Autopilot,
@@ -112,7 +123,11 @@ class SitlLink:
         speed: float = 1.0,
         lockstep_rate_hz: float | None = None,
         log_path: Path | None = None,
+        signing_key: bytes | None = None,
+        require_signing: bool = False,
     ) -> None:
+        if require_signing and signing_key is None:
+            raise ValueError("--require-signing needs a signing key")
         if not (math.isfinite(speed) and speed > 0.0):
             raise ValueError(f"--speed must be positive, got {speed}")
         if lockstep_rate_hz is not None and not lockstep_rate_hz > 0.0:
@@ -130,7 +145,15 @@ class SitlLink:
         self.foreign_messages = 0
         self._dt_s = 1.0 / sim.rate_hz
         self._tx = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
-        self._rx = self._new_parser()
+        self._policy = SignaturePolicy(require_signing)
+        self._rx = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=0)
+        self._rx.robust_parsing = True
+        if signing_key is not None:
+            now = time.time()
+            enable_signing(self._tx, signing_key, unix_s=now, sign_outgoing=True, policy=None)
+            enable_signing(
+                self._rx, signing_key, unix_s=now, sign_outgoing=False, policy=self._policy
+            )
         self._control = Control(0.0, np.zeros(3), sim.state.attitude_q, 128)
         self._stop = threading.Event()
         self._running = False
@@ -265,10 +288,10 @@ class SitlLink:
 
     # --- receiving ------------------------------------------------------------------------
 
-    def _new_parser(self) -> mavlink.MAVLink:
-        parser = mavlink.MAVLink(None, srcSystem=self.system_id, srcComponent=0)
-        parser.robust_parsing = True
-        return parser
+    @property
+    def signature_counters(self) -> SignatureCounters:
+        """Incoming messages the signing policy refused (or let through unsigned)."""
+        return self._policy.counters
 
     def _receive(self, timeout_s: float) -> None:
         readable, _, _ = select.select([self._sock], [], [], timeout_s)
@@ -284,11 +307,14 @@ class SitlLink:
         try:
             msgs = self._rx.parse_buffer(data) or []
         except Exception:  # pymavlink raises many types on garbage; none may stop the loop
+            # drop the buffered bytes but keep the signing state (stream timestamps: no replay)
             self.parse_errors += 1
-            self._rx = self._new_parser()
+            self._rx.buf = bytearray()
+            self._rx.buf_index = 0
             return []
-        good = [m for m in msgs if m.get_type() != "BAD_DATA"]
-        self.parse_errors += len(msgs) - len(good)
+        kept = [m for m in msgs if not is_signature_rejection(m)]
+        good = [m for m in kept if m.get_type() != "BAD_DATA"]
+        self.parse_errors += len(kept) - len(good)
         return good
 
     def _handle(self, msg: Any, addr: tuple[str, int]) -> None:
@@ -383,6 +409,7 @@ class SitlLink:
         )
 
     def _sys_status(self) -> Any:
+        sig = self._policy.counters
         return self._tx.sys_status_encode(
             0,
             0,
@@ -395,7 +422,7 @@ class SitlLink:
             min(self.parse_errors, 0xFFFF),
             min(self.autopilot.refused_setpoints, 0xFFFF),
             min(self.foreign_messages, 0xFFFF),
-            0,
+            min(sig.unsigned_rejected + sig.bad_signature_rejected, 0xFFFF),
             0,
         )
 
