@@ -16,7 +16,6 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -163,11 +162,67 @@ class ThreatScript:
         self._session.close()  # type: ignore[no-untyped-call]
 
 
-def _progress_printer() -> Callable[[str], None]:
-    def show(text: str) -> None:
-        print(f"[demo {time.strftime('%H:%M:%S')}] {text}", flush=True)
+class Progress:
+    """The demo's progress: event lines, and a status line refreshed every second.
 
-    return show
+    On a terminal the status line is rewritten in place; in a log it is printed every
+    ``LOG_EVERY_S`` seconds instead.
+    """
+
+    LOG_EVERY_S = 5.0
+
+    def __init__(self, service: MissionService) -> None:
+        self.service = service
+        self.tty = sys.stdout.isatty()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="demo-progress", daemon=True)
+        self._lock = threading.Lock()
+
+    def event(self, text: str) -> None:
+        with self._lock:
+            prefix = "\r\x1b[2K" if self.tty else ""
+            print(f"{prefix}[demo {time.strftime('%H:%M:%S')}] {text}", flush=True)
+
+    def status_line(self) -> str | None:
+        loop = self.service.loop
+        if loop is None or loop.last_position_m is None:
+            return None
+        p = loop.last_position_m
+        (gx, gy) = self.service.cfg.mission.goal
+        err = ""
+        try:
+            r = loop.rows[-1]  # the supervisor drains this deque concurrently
+        except IndexError:
+            pass
+        else:
+            err = f"  err {math.dist((r.x, r.y, r.z), (r.ref_x, r.ref_y, r.ref_z)):.2f} m"
+        return (
+            f"phase {loop.mission.log_phase:<7} t {loop.now():6.1f} s  "
+            f"pos ({p[0]:5.1f}, {p[1]:5.1f}, {p[2]:5.1f})  to goal "
+            f"{math.hypot(gx - p[0], gy - p[1]):5.1f} m  plan v{loop.plan_version}{err}"
+        )
+
+    def _run(self) -> None:
+        last_log = -math.inf
+        while not self._stop.wait(1.0):
+            line = self.status_line()
+            if line is None:
+                continue
+            with self._lock:
+                if self.tty:
+                    print(f"\r\x1b[2K{line}", end="", flush=True)
+                elif time.monotonic() - last_log >= self.LOG_EVERY_S:
+                    last_log = time.monotonic()
+                    print(f"[demo {time.strftime('%H:%M:%S')}] {line}", flush=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2.0)
+        if self.tty:
+            print(flush=True)
 
 
 def format_summary(summary: dict[str, Any]) -> str:
@@ -201,8 +256,10 @@ def run_demo(out_dir: Path) -> int:
     """Fly the demo; returns the service's exit code."""
     cfg = demo_config(free_port(), free_port(socket.SOCK_STREAM))
     setup = load_mission(cfg)
-    show = _progress_printer()
-    service = MissionService(setup, out_dir, progress=show)
+    service = MissionService(setup, out_dir)
+    progress = Progress(service)
+    service.progress = progress.event
+    show = progress.event
     stub = start_stub(cfg)
     script: ThreatScript | None = None
     try:
@@ -219,9 +276,11 @@ def run_demo(out_dir: Path) -> int:
 
         starter = threading.Thread(target=start_script_when_bus_up, daemon=True)
         starter.start()
+        progress.start()
         code = service.run()
         starter.join(timeout=5.0)
     finally:
+        progress.stop()
         if script is not None:
             script.close()
         stop_process(stub)
