@@ -44,9 +44,11 @@ from mission_service.adapters.mavlink_codec import set_attitude_target_rates
 from mission_service.adapters.mavlink_udp import UdpMavlink
 from mission_service.adapters.zenoh_bus import ZenohBus
 from mission_service.core.controller import ControlCommand, FlightController
+from mission_service.core.flatness import attitude_rate_setpoint
 from mission_service.core.metrics import LogRow, ReplanRecord, ThreatRecord, summarize
 from mission_service.core.mission import MissionInputs, MissionState, Phase, advance, set_blocked
 from mission_service.core.profiles import ReferenceSource, braking_point, quintic_to_rest
+from mission_service.core.rotations import yaw_of_quat
 from mission_service.core.route import RoutePlanner
 from mission_service.core.threats import Rejection, ThreatBook, parse_threat
 from mission_service.mission_setup import MissionSetup
@@ -67,11 +69,9 @@ GUID_OPTIONS_THRUST_BIT = 8
 """ArduPilot GUID_OPTIONS bit 3: SET_ATTITUDE_TARGET ``thrust`` is thrust, not a climb rate."""
 STREAM_BEFORE_OFFBOARD_S = 1.2
 TELEMETRY_RATE_HZ = 50.0
-STATE_TIMEOUT_S = 0.3
-"""Telemetry older than this is bridged on the model's prediction."""
-STOP_STREAMING_AFTER_S = 0.5
-"""Telemetry older than this: stop streaming so that the autopilot's own failsafe takes over."""
-LINK_LOST_EXIT_S = 3.0
+PARAM_TIMEOUT_S = 1.0
+BRIDGE_AFTER_S = 0.1
+"""Telemetry older than this (5 missed 50 Hz samples) is replaced by its prediction."""
 LANDING_SPEED_M_S = 0.5
 LAND_BELOW_GROUND_M = 0.3
 """The landing reference ends this far below the terrain, so touchdown is certain."""
@@ -132,7 +132,13 @@ class PendingSwitch:
 
 @dataclass
 class LoopStats:
-    """Loop timing: periods, lateness past the deadline, overruns, step times (microseconds)."""
+    """Loop timing: periods, lateness past the deadline, step times (microseconds), and counts.
+
+    ``overruns``: ticks that started more than one period after their deadline (the step before
+    overran, or the thread was not scheduled; the schedule re-bases instead of bursting).
+    ``fallbacks``: ticks that sent the braking fallback (the MPC's own, or ours when the step
+    raised); ``errors``: steps that raised; ``bridged``: ticks flown on the predicted state.
+    """
 
     periods_us: deque[float] = field(default_factory=lambda: deque(maxlen=20000))
     late_us: deque[float] = field(default_factory=lambda: deque(maxlen=20000))
@@ -140,6 +146,7 @@ class LoopStats:
     overruns: int = 0
     fallbacks: int = 0
     errors: int = 0
+    bridged: int = 0
     ticks: int = 0
 
     def summary(self) -> dict[str, Any]:
@@ -154,11 +161,22 @@ class LoopStats:
             "overruns": self.overruns,
             "fallbacks": self.fallbacks,
             "errors": self.errors,
+            "bridged": self.bridged,
         }
 
 
 class ControlLoop:
-    """The fixed-rate loop. The supervisor changes its inputs through the methods below."""
+    """The fixed-rate loop. The supervisor changes its inputs through the methods below.
+
+    Link health, from the age ``a`` of the newest LOCAL_POSITION_NED (``[mavlink]``):
+    ``a <= BRIDGE_AFTER_S``: the MPC flies on it; ``BRIDGE_AFTER_S < a <= state_timeout_s``: on
+    the prediction (constant velocity plus the last commanded acceleration: the MPC model, eq.
+    2.6-2.10 with zero jerk: ``p + v a + acc a^2 / 2``, ``v + acc a``; counted ``bridged``);
+    ``state_timeout_s < a <= link_loss_s``: the braking fallback on that prediction (counted
+    ``fallbacks``); ``a > link_loss_s``: stop streaming (``link_lost`` latches until the
+    supervisor calls :meth:`resume`), so that the autopilot's own offboard-loss failsafe takes
+    over.
+    """
 
     def __init__(
         self,
@@ -185,6 +203,8 @@ class ControlLoop:
         self.pending: PendingSwitch | None = None
         self.switched: list[tuple[PendingSwitch, float]] = []
         self.link_lost = False
+        self.state_timeout_s = setup.cfg.mavlink.state_timeout_s
+        self.link_loss_s = setup.cfg.mavlink.link_loss_s
         self.last_position_m: FloatArray | None = None
         self.last_velocity_m_s = np.zeros(3)
         self._lock = threading.Lock()
@@ -263,6 +283,72 @@ class ControlLoop:
         with self._lock:
             self.mission = set_blocked(self.mission, False, self.now())
 
+    def resume(self) -> None:
+        """After a link loss: stream again, from the state measured now (see :meth:`rebase`)."""
+        with self._lock:
+            self.link_lost = False
+            self._rebase()
+
+    def rebase(self) -> None:
+        """Restart the phase's reference from the measured state; the command history is
+        forgotten. Take-off: a new climb to the route's start; track and hold: a gentle stop
+        (1 m/s) from the current state at no less than ``clearance_m`` (a track is marked blocked
+        until a replan is switched in, so the stop's end is not taken for the goal); land: a new
+        descent from here."""
+        with self._lock:
+            self._rebase()
+
+    def _rebase(self) -> None:
+        tel = self.link.snapshot()
+        if tel.position_ned_m is None or tel.velocity_ned_m_s is None or not self.flying:
+            return
+        t = self.now()
+        p = local_ned_to_world_enu(tel.position_ned_m, self.setup.home_world_m)
+        v = ned_to_enu(tel.velocity_ned_m_s)
+        self.controller.reset()
+        self.pending = None
+        self.last_position_m, self.last_velocity_m_s = p, v
+        phase = self.mission.phase
+        if phase is Phase.TAKEOFF and self.route is not None:
+            target = self.route.sample(self.route.t0_s)[0]
+            self.reference = self.gentle_to_rest(
+                t, p, target, min(1.0, self.setup.route.limits.speed_m_s)
+            )
+        elif phase in (Phase.TRACK, Phase.HOLD):
+            # Stop, and climb back to the clearance the failsafe may have lost meanwhile.
+            stop = braking_point(p, v, 0.5 * self.setup.route.limits.acc_xy_max_m_s2)
+            floor = float(self.setup.terrain.height_at(stop[0], stop[1]))
+            stop[2] = max(float(stop[2]), floor + self.setup.cfg.mission.clearance_m)
+            self.reference = self.gentle_to_rest(t, p, stop, 1.0, v)
+            if phase is Phase.TRACK:
+                self.mission = set_blocked(self.mission, True, t)
+        elif phase is Phase.LAND:
+            ground = float(self.setup.terrain.height_at(p[0], p[1]))
+            target = np.array([p[0], p[1], ground - LAND_BELOW_GROUND_M])
+            self.reference = self.gentle_to_rest(t, p, target, LANDING_SPEED_M_S, v)
+
+    def gentle_to_rest(
+        self,
+        t: float,
+        p: FloatArray,
+        target: FloatArray,
+        speed_m_s: float,
+        v: FloatArray | None = None,
+        a: FloatArray | None = None,
+    ) -> ReferenceSource:
+        """A gentle quintic from ``(p, v, a)`` to rest at ``target`` (take-off and landing)."""
+        lim = self.setup.route.limits
+        return quintic_to_rest(
+            t,
+            p,
+            np.zeros(3) if v is None else v,
+            np.zeros(3) if a is None else a,
+            target,
+            speed_max_m_s=speed_m_s,
+            acc_max_m_s2=0.25 * lim.acc_xy_max_m_s2,
+            jerk_max_m_s3=0.25 * lim.jerk_max_m_s3,
+        )
+
     # -- the loop -------------------------------------------------------------------------
     def _run(self) -> None:
         next_deadline = self.clock()
@@ -297,19 +383,34 @@ class ControlLoop:
         p = local_ned_to_world_enu(tel.position_ned_m, home)
         v = ned_to_enu(tel.velocity_ned_m_s)
         age = now_wall - tel.position_rx_s
-        if age > STATE_TIMEOUT_S:
+        if age > BRIDGE_AFTER_S:
             # Bridge a short gap on the prediction: constant velocity plus the last command.
             acc = self.controller.last_acceleration_m_s2
             p = p + v * age + 0.5 * acc * age * age
             v = v + acc * age
+            self.stats.bridged += 1
         return p, v
+
+    def _fallback_setpoint(
+        self, v: FloatArray, attitude: FloatArray | None
+    ) -> AttitudeRateSetpoint:
+        """The MPC's braking fallback when the step itself failed: ``a = clip(-v / T_b)``
+        (``T_b`` = the MPC's ``fallback_brake_time_s``, boxes of eq. 3.5-3.6), zero jerk,
+        converted as every command is (eq. 2.3-2.5), at the current heading."""
+        mpc = self.setup.mpc
+        acc = -v / mpc.fallback_brake_time_s
+        scale = min(1.0, mpc.acc_xy_max_m_s2 / max(float(np.hypot(acc[0], acc[1])), 1e-9))
+        acc[:2] *= scale
+        acc[2] = min(max(acc[2], mpc.acc_z_min_m_s2), mpc.acc_z_max_m_s2)
+        yaw = float(yaw_of_quat(attitude)) if attitude is not None else 0.0
+        return attitude_rate_setpoint(self.setup.flatness, acc, np.zeros(3), yaw, 0.0, attitude)
 
     def _tick(self) -> None:
         now_wall = self.clock()
         t = now_wall - self.t_origin_s
         tel = self.link.snapshot()
-        age = now_wall - tel.position_rx_s
-        self.link_lost = age > STOP_STREAMING_AFTER_S
+        if now_wall - tel.position_rx_s > self.link_loss_s:
+            self.link_lost = True
         if not self.streaming or self.link_lost:
             return
         state = self._state(tel, now_wall)
@@ -328,8 +429,19 @@ class ControlLoop:
             if self.mission.phase is Phase.DONE:
                 self._send(_idle_setpoint())
                 return
+            if now_wall - tel.position_rx_s > self.state_timeout_s:
+                self.stats.fallbacks += 1
+                self._send(self._fallback_setpoint(v, attitude))
+                return
             tic = time.perf_counter()
-            cmd = self.controller.step(t, p, v, self.reference, attitude)
+            try:
+                cmd = self.controller.step(t, p, v, self.reference, attitude)
+            except Exception:  # a broken step: brake this tick, count it, try again next tick
+                self.stats.errors += 1
+                self.stats.fallbacks += 1
+                log.exception("control step failed: braking fallback sent")
+                self._send(self._fallback_setpoint(v, attitude))
+                return
             step_us = (time.perf_counter() - tic) * 1e6
             self._send(cmd.setpoint)
             if cmd.mpc.fallback:
@@ -397,17 +509,7 @@ class ControlLoop:
         elif self.mission.phase is Phase.LAND:
             rp, rv, ra, _ = self.reference.sample(t)
             target = np.array([rp[0], rp[1], ground - LAND_BELOW_GROUND_M])
-            lim = self.setup.route.limits
-            self.reference = quintic_to_rest(
-                t,
-                rp,
-                rv,
-                ra,
-                target,
-                speed_max_m_s=LANDING_SPEED_M_S,
-                acc_max_m_s2=0.25 * lim.acc_xy_max_m_s2,
-                jerk_max_m_s3=0.25 * lim.jerk_max_m_s3,
-            )
+            self.reference = self.gentle_to_rest(t, rp, target, LANDING_SPEED_M_S, rv, ra)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -438,8 +540,10 @@ class MissionService:
         stay: bool = False,
         clock: Callable[[], float] = time.monotonic,
         progress: Callable[[str], None] | None = None,
+        controller_factory: Callable[[MissionSetup], FlightController] | None = None,
     ) -> None:
         self.setup = setup
+        self.controller_factory = controller_factory or MissionSetup.controller
         self.cfg = setup.cfg
         self.out_dir = out_dir
         self.stay = stay
@@ -458,6 +562,9 @@ class MissionService:
         self._reported_switches = 0
         self._lead_s = 0.05
         self._statustexts: deque[tuple[float, int, str]] = deque(maxlen=50)
+        self._engaged_at = math.inf
+        self._link_down: tuple[float, float] | None = None
+        """(last telemetry before the loss, when the loss was seen), while the link is down."""
         self.link: AutopilotLink | None = None
         self.bus: ZenohBus | None = None
         self.worker: PlannerWorker | None = None
@@ -564,28 +671,35 @@ class MissionService:
         return link
 
     def _set_ardupilot_thrust_option(self, link: AutopilotLink) -> None:
-        link.send(
-            link.mav.param_set_encode(
-                link.target_system,
-                1,
-                b"GUID_OPTIONS",
-                float(GUID_OPTIONS_THRUST_BIT),
-                mavlink2.MAV_PARAM_TYPE_INT32,
-            )
+        """Read GUID_OPTIONS, set bit 3 on top of what is there, and check the PARAM_VALUE
+        answer; an unconfirmed option is reported (event ``guid_options_unconfirmed``): the
+        autopilot would read ``thrust`` as a climb rate."""
+        current = link.param_read("GUID_OPTIONS", timeout_s=PARAM_TIMEOUT_S)
+        wanted = (int(current) if current is not None else 0) | GUID_OPTIONS_THRUST_BIT
+        answer = link.param_set(
+            "GUID_OPTIONS", float(wanted), mavlink2.MAV_PARAM_TYPE_INT32, timeout_s=PARAM_TIMEOUT_S
         )
+        if answer is None or not int(answer) & GUID_OPTIONS_THRUST_BIT:
+            self._event("guid_options_unconfirmed", answer=answer)
+            self._say("warning: GUID_OPTIONS bit 3 not confirmed; thrust may be read as climb rate")
+        else:
+            self._event("guid_options_set", value=int(answer))
+
+    def _set_control_mode(self, link: AutopilotLink) -> None:
+        for attempt in range(5):
+            result = link.command_long(mavlink2.MAV_CMD_DO_SET_MODE, self._mode_command())
+            if result == mavlink2.MAV_RESULT_ACCEPTED:
+                return
+            self._event("mode_refused", attempt=attempt, result=result)
+            time.sleep(0.5)
+        raise MissionEndedError("the autopilot refused the offboard/guided mode")
 
     def _engage(self, link: AutopilotLink, loop: ControlLoop) -> None:
         loop.streaming = True
         time.sleep(STREAM_BEFORE_OFFBOARD_S)  # the autopilot wants a setpoint stream first
-        for attempt in range(5):
-            result = link.command_long(mavlink2.MAV_CMD_DO_SET_MODE, self._mode_command())
-            if result == mavlink2.MAV_RESULT_ACCEPTED:
-                break
-            self._event("mode_refused", attempt=attempt, result=result)
-            time.sleep(0.5)
-        else:
-            raise MissionEndedError("the autopilot refused the offboard/guided mode")
-        if not link.snapshot().armed:
+        self._set_control_mode(link)
+        already_armed = link.snapshot().armed
+        if not already_armed:
             for attempt in range(3):
                 result = link.command_long(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,))
                 if result == mavlink2.MAV_RESULT_ACCEPTED:
@@ -594,7 +708,8 @@ class MissionService:
                 time.sleep(0.5)
             else:
                 raise MissionEndedError("the autopilot refused to arm")
-        self._event("engaged", mode=self.cfg.mavlink.autopilot)
+        self._engaged_at = self.clock()
+        self._event("engaged", mode=self.cfg.mavlink.autopilot, already_armed=already_armed)
 
     def _initial_route(self, route: RoutePlanner, zones: tuple[NoFlyZone, ...]) -> Any:
         m = self.cfg.mission
@@ -606,21 +721,12 @@ class MissionService:
         return trajectory
 
     def _takeoff(self, loop: ControlLoop, route_ref: ReferenceSource) -> ReferenceSource:
-        assert loop.last_position_m is not None or self.link is not None
-        tel = self.link.snapshot() if self.link else None
-        assert tel is not None and tel.position_ned_m is not None
+        tel = loop.link.snapshot()
+        assert tel.position_ned_m is not None
         p0 = local_ned_to_world_enu(tel.position_ned_m, self.setup.home_world_m)
         target = route_ref.sample(route_ref.t0_s)[0]
-        lim = self.setup.route.limits
-        return quintic_to_rest(
-            self.now(),
-            p0,
-            np.zeros(3),
-            np.zeros(3),
-            target,
-            speed_max_m_s=min(1.0, lim.speed_m_s),
-            acc_max_m_s2=0.25 * lim.acc_xy_max_m_s2,
-            jerk_max_m_s3=0.25 * lim.jerk_max_m_s3,
+        return loop.gentle_to_rest(
+            self.now(), p0, target, min(1.0, self.setup.route.limits.speed_m_s)
         )
 
     # -- threats and plans ----------------------------------------------------------------
@@ -663,7 +769,17 @@ class MissionService:
             self._event("threat_expired", id=tid)
         return changes
 
-    def _request_replan(self, loop: ControlLoop, threat_id: str, received_s: float) -> None:
+    def _request_replan(
+        self,
+        loop: ControlLoop,
+        reason: str,
+        threat_id: str | None,
+        received_s: float,
+        *,
+        not_before_s: float = -math.inf,
+    ) -> None:
+        """Plan from the reference's state at the switch time ``max(now + lead, not_before_s)``
+        (in track), or from the mission's start (before it)."""
         assert self.worker is not None
         self._version += 1
         zones = self._zones()
@@ -671,17 +787,17 @@ class MissionService:
         in_track = loop.mission.phase is Phase.TRACK and loop.flying
         if in_track and loop.reference is not None:
             self._brake_if_entering(loop, zones, t)
-        lead = self._lead_s
-        initial = loop.current_reference_state(t + lead) if in_track else None
+        t_switch = max(t + self._lead_s, not_before_s)
+        initial = loop.current_reference_state(t_switch) if in_track else None
         start = (float(initial[0][0]), float(initial[0][1])) if initial else self.cfg.mission.start
         req = PlanRequest(
             version=self._version,
-            reason="threat",
+            reason=reason,
             threat_id=threat_id,
             start_xy=start,
             goal_xy=self.cfg.mission.goal,
             no_fly=zones,
-            t_switch_s=t + lead if in_track else 0.0,
+            t_switch_s=t_switch if in_track else 0.0,
             initial=initial,
             received_s=received_s,
         )
@@ -718,7 +834,12 @@ class MissionService:
             reference: ReferenceSource = res.trajectory
             loop.schedule(
                 PendingSwitch(
-                    req.version, reference, req.t_switch_s, req.received_s, req.threat_id, "threat"
+                    req.version,
+                    reference,
+                    req.t_switch_s,
+                    req.received_s,
+                    req.threat_id,
+                    req.reason,
                 )
             )
             self._record_plan(
@@ -822,13 +943,13 @@ class MissionService:
         )
         self.worker = PlannerWorker(self.setup.terrain, self.setup.route, warmup=warmup)
         link = self._start_link()
-        loop = ControlLoop(self.setup, link, self.setup.controller(), self.clock, self.t_origin_s)
+        controller = self.controller_factory(self.setup)
+        loop = ControlLoop(self.setup, link, controller, self.clock, self.t_origin_s)
         self.loop = loop
         loop.start()
         self._say("streaming setpoints, requesting offboard and arming")
         self._engage(link, loop)
         loop.begin_flight(self._takeoff(loop, route_ref), route_ref)
-        engaged_at = self.clock()
         last_state_pub = last_plan_pub = -math.inf
         last_phase = ""
         while True:
@@ -836,7 +957,7 @@ class MissionService:
                 self._stop_and_hold(link, loop)
                 return EXIT_OK
             for threat_id, received in self._drain_threats():
-                self._request_replan(loop, threat_id, received)
+                self._request_replan(loop, "threat", threat_id, received)
             assert self.worker is not None
             self._handle_results(loop, self.worker.poll())
             self._collect_switches(loop)
@@ -854,28 +975,27 @@ class MissionService:
             if phase != last_phase:
                 last_phase = phase
                 self._say(f"phase: {phase}")
-            self._supervise(link, loop, tel, engaged_at)
+            self._supervise(link, loop, tel)
             done = loop.mission.phase is Phase.DONE
             if done and self._finish_landing(link, loop) and not self.stay:
                 return EXIT_OK
             time.sleep(0.02)
 
-    def _supervise(
-        self, link: AutopilotLink, loop: ControlLoop, tel: Telemetry, engaged_at: float
-    ) -> None:
-        now = self.clock()
-        if now - tel.position_rx_s > LINK_LOST_EXIT_S:
-            self._event("link_lost", silent_s=round(now - tel.position_rx_s, 2))
-            raise MissionEndedError("link lost: no telemetry from the autopilot")
-        if loop.link_lost and not getattr(self, "_reported_stale", False):
-            self._reported_stale = True
-            self._event("telemetry_stale", stopped_streaming=True)
+    def _supervise(self, link: AutopilotLink, loop: ControlLoop, tel: Telemetry) -> None:
+        """The exit conditions, each reported as an event first. The loop stops commanding
+        (``streaming`` off) before a MissionEndedError, so the autopilot keeps the vehicle."""
         if tel.reboots > 0:
-            self._event("autopilot_reboot")
+            loop.streaming = False
+            self._event("autopilot_reboot", time_boot_ms=tel.position_boot_ms)
             raise MissionEndedError("autopilot rebooted (time_boot_ms went back)")
+        if self._supervise_link(link, loop, tel):
+            return
+        now = self.clock()
         landing_done = loop.mission.phase is Phase.DONE
+        engaged_at = self._engaged_at
         if now - engaged_at > MODE_CHANGE_GRACE_S and tel.heartbeat_rx_s > engaged_at:
             if not self._in_control_mode(tel) and not landing_done:
+                loop.streaming = False
                 texts = "; ".join(t for _, _, t in list(self._statustexts)[-3:])
                 self._event("mode_changed", custom_mode=tel.custom_mode, statustext=texts)
                 raise MissionEndedError(
@@ -883,8 +1003,68 @@ class MissionService:
                     f"{': ' + texts if texts else ''}): failsafe or pilot takeover"
                 )
             if not tel.armed and not landing_done:
+                loop.streaming = False
                 self._event("disarmed_in_flight")
                 raise MissionEndedError("the autopilot disarmed during the mission")
+
+    def _supervise_link(self, link: AutopilotLink, loop: ControlLoop, tel: Telemetry) -> bool:
+        """Link-loss supervision; True while the link is down (no mode checks then).
+
+        The loop stops streaming once telemetry is ``link_loss_s`` old (event ``link_lost``).
+        The link is back once telemetry is fresh again and a HEARTBEAT newer than the loss has
+        arrived (mode and armed state re-read): event ``link_restored``. Then, with
+        ``resume_after_link_loss``, the mission resumes from where the vehicle is
+        (:meth:`_resume`); without, the service stays passive and ends (exit 3). A link that
+        stays away for ``connect_timeout_s`` ends the mission too.
+        """
+        now = self.clock()
+        m = self.cfg.mavlink
+        if self._link_down is None:
+            if not loop.link_lost:
+                return False
+            self._link_down = (tel.position_rx_s, now)
+            self._event(
+                "link_lost", silent_s=round(now - tel.position_rx_s, 3), stopped_streaming=True
+            )
+            self._say("link lost: setpoints stopped, the autopilot's failsafe has the vehicle")
+        down_since, seen_at = self._link_down
+        fresh = now - tel.position_rx_s <= m.state_timeout_s
+        if not (fresh and tel.heartbeat_rx_s > seen_at):
+            if now - down_since > m.connect_timeout_s:
+                raise MissionEndedError(f"link lost: no telemetry for {now - down_since:.1f} s")
+            return True
+        self._link_down = None
+        self._event(
+            "link_restored",
+            down_s=round(tel.position_rx_s - down_since, 3),
+            custom_mode=tel.custom_mode,
+            armed=tel.armed,
+            resume=m.resume_after_link_loss,
+        )
+        if not m.resume_after_link_loss:
+            raise MissionEndedError(
+                f"link lost for {tel.position_rx_s - down_since:.1f} s; "
+                "resume_after_link_loss is false: the vehicle stays with the autopilot "
+                f"(custom_mode {tel.custom_mode:#x}, {'armed' if tel.armed else 'disarmed'})"
+            )
+        self._resume(link, loop)
+        return False
+
+    def _resume(self, link: AutopilotLink, loop: ControlLoop) -> None:
+        """Stream from the measured state, re-enter offboard/guided, rebase on the state then
+        and (in track) replan from there to the goal."""
+        if not link.snapshot().armed:
+            raise MissionEndedError("link restored but the autopilot has disarmed")
+        loop.resume()
+        time.sleep(STREAM_BEFORE_OFFBOARD_S)  # the autopilot wants a setpoint stream first
+        self._set_control_mode(link)
+        loop.rebase()
+        self._engaged_at = self.clock()
+        self._event("resumed", phase=loop.mission.phase.value)
+        if loop.mission.phase is Phase.TRACK and loop.reference is not None:
+            self._request_replan(
+                loop, "link_restored", None, self.now(), not_before_s=loop.reference.t_end_s
+            )
 
     def _finish_landing(self, link: AutopilotLink, loop: ControlLoop) -> bool:
         if not link.snapshot().armed:

@@ -86,6 +86,8 @@ class AutopilotLink:
         self._clock = clock
         self._lock = threading.Lock()
         self._acks: deque[CommandAck] = deque(maxlen=64)
+        self._params: dict[str, tuple[float, float]] = {}
+        """PARAM_VALUE answers: name -> (value, receipt time)."""
         self._ack_cv = threading.Condition(self._lock)
         self._telemetry = Telemetry()
         self.counters = LinkCounters()
@@ -158,6 +160,48 @@ class AutopilotLink:
                     self._ack_cv.wait(timeout=min(remaining, 0.05))
         return None
 
+    def param_set(
+        self, name: str, value: float, param_type: int, *, timeout_s: float = 1.0, retries: int = 3
+    ) -> float | None:
+        """PARAM_SET until a PARAM_VALUE of ``name`` arrives; the value it reports, or None."""
+        for _ in range(retries):
+            sent_at = self._clock()
+            self.send(
+                self.mav.param_set_encode(
+                    self.target_system, AUTOPILOT_COMPONENT, name.encode(), value, param_type
+                )
+            )
+            answer = self._wait_param(name, sent_at, timeout_s)
+            if answer is not None:
+                return answer
+        return None
+
+    def param_read(self, name: str, *, timeout_s: float = 1.0, retries: int = 3) -> float | None:
+        """PARAM_REQUEST_READ by name; the value the autopilot reports, or None."""
+        for _ in range(retries):
+            sent_at = self._clock()
+            self.send(
+                self.mav.param_request_read_encode(
+                    self.target_system, AUTOPILOT_COMPONENT, name.encode(), -1
+                )
+            )
+            answer = self._wait_param(name, sent_at, timeout_s)
+            if answer is not None:
+                return answer
+        return None
+
+    def _wait_param(self, name: str, sent_at: float, timeout_s: float) -> float | None:
+        deadline = sent_at + timeout_s
+        with self._ack_cv:
+            while True:
+                got = self._params.get(name)
+                if got is not None and got[1] >= sent_at:
+                    return got[0]
+                remaining = deadline - self._clock()
+                if remaining <= 0:
+                    return None
+                self._ack_cv.wait(timeout=min(remaining, 0.05))
+
     def _hb_loop(self) -> None:
         while not self._stop.is_set():
             self.send(
@@ -214,6 +258,11 @@ class AutopilotLink:
                 self.counters.stale_telemetry += 1
             if name == "COMMAND_ACK":
                 self._acks.append(CommandAck(int(msg.command), int(msg.result), now))
+                self._ack_cv.notify_all()
+            elif name == "PARAM_VALUE":
+                raw = msg.param_id
+                pid = (raw if isinstance(raw, str) else str(raw)).rstrip("\x00")
+                self._params[pid] = (float(msg.param_value), now)
                 self._ack_cv.notify_all()
         if name == "STATUSTEXT" and self._on_statustext is not None:
             raw = msg.text

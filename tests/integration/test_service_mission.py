@@ -8,102 +8,20 @@ from __future__ import annotations
 
 import json
 import math
-import socket
-import subprocess
-import sys
-import threading
 import time
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import pytest
 import zenoh
 
-from mission_service.adapters.flight_log import read_flight_log
 from mission_service.adapters.zenoh_bus import zenoh_config
 from mission_service.config import Config
 from mission_service.core.metrics import LogRow
 from mission_service.core.mission import Phase
 from mission_service.core.terrain import Terrain
-from mission_service.demo import demo_config, free_port, start_stub, stop_process
-from mission_service.mission_setup import load_mission
-from mission_service.service import MissionService
+from tests.flight_harness import flight
 
 pytestmark = pytest.mark.slow
-MISSION_TIMEOUT_S = 180.0
-
-
-@dataclass
-class Flight:
-    cfg: Config
-    terrain: Terrain
-    service: MissionService
-    out_dir: Path
-    config_file: Path
-    result: list[int]
-    thread: threading.Thread
-
-    def wait_until(self, what: str, cond: Callable[[], bool], timeout_s: float = 90.0) -> None:
-        deadline = time.monotonic() + timeout_s
-        while not cond():
-            assert self.thread.is_alive(), f"service ended before {what}"
-            assert time.monotonic() < deadline, f"timed out waiting for {what}"
-            time.sleep(0.05)
-
-    def finish(self) -> int:
-        self.thread.join(MISSION_TIMEOUT_S)
-        assert not self.thread.is_alive(), "mission did not finish"
-        return self.result[0]
-
-    def rows(self) -> list[LogRow]:
-        return read_flight_log(self.out_dir / "flight.csv")
-
-    def summary(self) -> dict[str, Any]:
-        return dict(json.loads((self.out_dir / "summary.json").read_text()))
-
-    def progress(self) -> float:
-        """Fraction of the straight start-goal distance covered."""
-        loop = self.service.loop
-        if loop is None or loop.last_position_m is None:
-            return 0.0
-        (sx, sy), (gx, gy) = self.cfg.mission.start, self.cfg.mission.goal
-        p = loop.last_position_m
-        return math.hypot(p[0] - sx, p[1] - sy) / math.hypot(gx - sx, gy - sy)
-
-    def threat_cli(self, *args: str) -> None:
-        cmd = [sys.executable, "-m", "mission_service", "threat", *args]
-        done = subprocess.run(
-            [*cmd, "--config", str(self.config_file)], capture_output=True, timeout=30
-        )
-        assert done.returncode == 0, done.stderr.decode()
-
-
-def _write_config(path: Path, cfg: Config) -> None:
-    zl = ", ".join(f'"{e}"' for e in cfg.zenoh.listen)
-    path.write_text(f'[zenoh]\nlisten = [{zl}]\nprefix = "{cfg.zenoh.prefix}"\n')
-
-
-@contextmanager
-def flight(tmp_path: Path, **mission: Any) -> Iterator[Flight]:
-    cfg = demo_config(free_port(), free_port(socket.SOCK_STREAM), **mission)
-    setup = load_mission(cfg)
-    service = MissionService(setup, tmp_path)
-    config_file = tmp_path / "threat-cli.toml"
-    _write_config(config_file, cfg)
-    stub = start_stub(cfg)
-    result: list[int] = []
-    thread = threading.Thread(target=lambda: result.append(service.run()), daemon=True)
-    thread.start()
-    try:
-        yield Flight(cfg, setup.terrain, service, tmp_path, config_file, result, thread)
-    finally:
-        if thread.is_alive():
-            service.request_stop()
-            thread.join(30.0)
-        stop_process(stub)
 
 
 def _tracked(rows: list[LogRow]) -> list[LogRow]:
