@@ -9,7 +9,16 @@ Key space (INTERFACE.md "Zenoh"), with ``P = {prefix}`` and ``V = P/vehicles/{ve
 
 Every session is opened in peer or client mode with multicast scouting off and, unless the caller
 explicitly allows more, listens on loopback only (Zenoh's own default scouts by multicast and
-listens on every interface).
+listens on every interface). With ``[zenoh] config_file`` the session is that Zenoh JSON5 file
+(TLS, ``transport/auth/usrpwd``, ``access_control``; see ``configs/zenoh-tls.json5``), with
+multicast scouting forced off and the same loopback rule on its listen endpoints (a file that
+sets none would listen on every interface, Zenoh's default, so it must set them).
+
+With ``[zenoh] threat_hmac_key_file`` / ``_env`` the bus exposes the key
+(:attr:`ZenohBus.threat_hmac_key`, for :func:`~mission_service.core.threats.parse_threat` and
+:func:`~mission_service.core.threats.check_removal`); :func:`publish_threat` and
+:func:`remove_threat` sign with it (a ``stamp`` is added to the report, a DELETE carries the
+signed ``{"delete", "stamp", "hmac"}`` object as its attachment).
 
 The threat subscriber does no parsing on Zenoh's thread: it records ``(key, kind, payload,
 receipt times)`` into a :class:`ThreatInbox`, which keeps only the newest event per key (flood
@@ -23,18 +32,21 @@ from __future__ import annotations
 import ipaddress
 import json
 import math
+import os
 import threading
 import time
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
+from pathlib import Path
 from types import TracebackType
 from typing import Any, Literal
 
 import numpy as np
 import zenoh
 
+from mission_service.adapters.signing import MIN_HMAC_KEY_BYTES, load_key
 from mission_service.config import ZenohConfig
-from mission_service.core.threats import MAX_PAYLOAD_BYTES, ThreatReport, check_report
+from mission_service.core.threats import MAX_PAYLOAD_BYTES, ThreatReport, check_report, sign
 from mission_service.errors import InputError
 
 Clock = Callable[[], float]
@@ -90,12 +102,7 @@ def zenoh_config(
     connect_list = list(connect)
     for endpoint in connect_list:
         _endpoint_host(endpoint)
-    for endpoint in listen_list:
-        if not is_loopback_endpoint(endpoint) and not allow_non_loopback:
-            raise InputError(
-                f"zenoh listen endpoint {endpoint!r} is not loopback; "
-                "listening wider must be allowed explicitly"
-            )
+    _check_listen(listen_list, allow_non_loopback, "zenoh ")
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("scouting/multicast/enabled", "false")
@@ -104,13 +111,67 @@ def zenoh_config(
     return conf
 
 
+def _check_listen(endpoints: Iterable[str], allow_non_loopback: bool, where: str) -> None:
+    for endpoint in endpoints:
+        if not is_loopback_endpoint(endpoint) and not allow_non_loopback:
+            raise InputError(
+                f"{where}listen endpoint {endpoint!r} is not loopback; listening wider (use "
+                "TLS and user/password authentication) must be allowed explicitly with "
+                "[zenoh] allow_non_loopback = true"
+            )
+
+
+def _endpoints(conf: zenoh.Config, which: Literal["listen", "connect"]) -> list[str]:
+    """``listen/endpoints`` (or connect) of a config: a list, or per mode ``{"peer": [...]}``."""
+    value = json.loads(conf.get_json(f"{which}/endpoints"))
+    if isinstance(value, dict):
+        return [str(e) for endpoints in value.values() for e in endpoints or ()]
+    return [str(e) for e in value or ()]
+
+
+def config_from_file(path: Path, *, allow_non_loopback: bool = False) -> zenoh.Config:
+    """A Zenoh JSON5 config file, multicast scouting forced off, listen endpoints checked.
+
+    InputError names the file when it cannot be loaded, and any listen endpoint that is not
+    loopback unless ``allow_non_loopback`` (Zenoh's default listens on every interface).
+    """
+    try:
+        conf = zenoh.Config.from_file(str(path))
+    except (zenoh.ZError, OSError, ValueError) as err:
+        raise InputError(f"zenoh.config_file {path}: cannot load: {err}") from None
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    _check_listen(_endpoints(conf, "listen"), allow_non_loopback, f"zenoh.config_file {path}: ")
+    return conf
+
+
+def session_config(cfg: ZenohConfig, *, allow_non_loopback: bool = False) -> zenoh.Config:
+    """The service's session: ``cfg.config_file`` when set, else built from the fields."""
+    if cfg.config_file is not None:
+        return config_from_file(cfg.config_file, allow_non_loopback=allow_non_loopback)
+    return zenoh_config(cfg.mode, cfg.listen, cfg.connect, allow_non_loopback=allow_non_loopback)
+
+
+def load_threat_hmac_key(cfg: ZenohConfig, environ: Mapping[str, str]) -> bytes | None:
+    """The threat-report HMAC key of ``[zenoh]`` (at least 16 bytes), or None."""
+    key = load_key(
+        cfg.threat_hmac_key_file,
+        cfg.threat_hmac_key_env,
+        environ,
+        labels=("zenoh.threat_hmac_key_file", "zenoh.threat_hmac_key_env"),
+        min_bytes=MIN_HMAC_KEY_BYTES,
+        exact=False,
+    )
+    return None if key is None else key.value
+
+
 @dataclass(frozen=True)
 class ThreatEvent:
     """One raw threat sample as received; ``payload`` is cut at ``MAX_PAYLOAD_BYTES + 1`` bytes.
 
     ``threat_id`` is the key after ``{prefix}/threats/`` (a key with more chunks gives an id with a
     ``/``, which the parser rejects as ``bad_key``). ``received_s`` is on the bus's clock,
-    ``received_unix_s`` the Unix time of the same instant.
+    ``received_unix_s`` the Unix time of the same instant. ``attachment`` is the sample's
+    attachment (cut like the payload; a signed DELETE carries its tag there).
     """
 
     key: str
@@ -119,6 +180,7 @@ class ThreatEvent:
     payload: bytes
     received_s: float
     received_unix_s: float
+    attachment: bytes = b""
 
 
 @dataclass(frozen=True)
@@ -200,7 +262,8 @@ class ZenohBus:
 
     ``status_provider`` is called on Zenoh's thread for each ``.../status`` query; it must be
     thread-safe and quick. ``clock`` (default ``time.monotonic``) stamps received threat events;
-    ``unix_clock`` (default ``time.time``) gives the Unix time of the same instant.
+    ``unix_clock`` (default ``time.time``) gives the Unix time of the same instant. The threat
+    HMAC key is read from ``environ`` (default ``os.environ``) when ``cfg`` names a variable.
     """
 
     def __init__(
@@ -213,10 +276,11 @@ class ZenohBus:
         unix_clock: Clock = time.time,
         max_keys: int = DEFAULT_MAX_KEYS,
         allow_non_loopback: bool = False,
+        environ: Mapping[str, str] | None = None,
     ) -> None:
-        self._conf = zenoh_config(
-            cfg.mode, cfg.listen, cfg.connect, allow_non_loopback=allow_non_loopback
-        )
+        self._conf = session_config(cfg, allow_non_loopback=allow_non_loopback)
+        self.threat_hmac_key = load_threat_hmac_key(cfg, os.environ if environ is None else environ)
+        """The key threat reports must be signed with (None: reports are not authenticated)."""
         self.prefix = cfg.prefix
         self.vehicle_key = f"{cfg.prefix}/vehicles/{vehicle_id}"
         self._threats_root = f"{cfg.prefix}/threats/"
@@ -285,6 +349,8 @@ class ZenohBus:
             key = str(sample.key_expr)
             deleting = sample.kind == zenoh.SampleKind.DELETE
             payload = b"" if deleting else sample.payload.to_bytes()[: MAX_PAYLOAD_BYTES + 1]
+            attached = sample.attachment
+            attachment = b"" if attached is None else attached.to_bytes()[: MAX_PAYLOAD_BYTES + 1]
             event = ThreatEvent(
                 key=key,
                 threat_id=key.removeprefix(self._threats_root),
@@ -292,6 +358,7 @@ class ZenohBus:
                 payload=payload,
                 received_s=now_s,
                 received_unix_s=now_unix_s,
+                attachment=attachment,
             )
         except Exception:
             self._inbox.count_drop()
@@ -333,18 +400,31 @@ class ZenohBus:
         self._publish("events", event)
 
 
+def _publisher_config(cfg: ZenohConfig) -> zenoh.Config:
+    """A session that dials the service: its endpoints (or the config file's) as connect."""
+    if cfg.config_file is None:
+        return zenoh_config(cfg.mode, [EPHEMERAL_LOOPBACK], [*cfg.connect, *cfg.listen])
+    conf = config_from_file(cfg.config_file, allow_non_loopback=True)
+    dial = [*_endpoints(conf, "connect"), *_endpoints(conf, "listen")]
+    conf.insert_json5("listen/endpoints", "[]")
+    conf.insert_json5("connect/endpoints", json.dumps(sorted(set(dial))))
+    return conf
+
+
 def _send_threat(
     cfg: ZenohConfig,
     threat_id: str,
     payload: bytes | None,
     match_timeout_s: float,
+    attachment: bytes | None = None,
 ) -> bool:
     """Open a session to the service's endpoints, wait for a matching subscriber, put or delete.
 
-    The helper's own session listens on an ephemeral loopback port and closes (flushing the put)
-    before returning. Returns whether a subscriber matched before the put (it is sent either way).
+    The helper's own session listens on an ephemeral loopback port (none with a config file)
+    and closes (flushing the put) before returning. Returns whether a subscriber matched before
+    the put (it is sent either way).
     """
-    conf = zenoh_config(cfg.mode, [EPHEMERAL_LOOPBACK], [*cfg.connect, *cfg.listen])
+    conf = _publisher_config(cfg)
     try:
         session = zenoh.open(conf)
     except zenoh.ZError as err:
@@ -359,7 +439,7 @@ def _send_threat(
         status: Any = publisher.matching_status
         is_matched = bool(status.matching) or matched.wait(match_timeout_s)
         if payload is None:
-            publisher.delete()
+            publisher.delete(attachment=attachment)
         else:
             publisher.put(payload)
     return is_matched
@@ -374,20 +454,27 @@ def publish_threat(
     ttl_s: float | None = None,
     *,
     match_timeout_s: float = 2.0,
+    environ: Mapping[str, str] | None = None,
+    unix_clock: Clock = time.time,
 ) -> bool:
     """PUT a threat report on ``{prefix}/threats/{threat_id}`` (``mission-service threat add``).
 
     The report is checked first (id, finite numbers, ``0 < radius_m <= max_radius_m``,
     ``ttl_s > 0``; the terrain check is the service's) and :class:`InputError` names the problem.
-    Without a stamp, ``ttl_s`` counts from the service's receipt. Returns whether a subscriber
-    matched within ``match_timeout_s``.
+    Without a stamp, ``ttl_s`` counts from the service's receipt. With a threat HMAC key in
+    ``cfg`` (its variable read from ``environ``, default ``os.environ``) the report gets
+    ``stamp = unix_clock()`` and is signed. Returns whether a subscriber matched within
+    ``match_timeout_s``.
     """
     report = ThreatReport(id=threat_id, x=x, y=y, radius_m=radius_m, ttl_s=ttl_s)
     problem = check_report(report, threat_id, cfg.max_radius_m)
     if problem is not None:
         raise InputError(f"threat {threat_id!r}: {problem.reason}: {problem.detail}")
-    payload = report.model_dump_json(exclude_none=True).encode()
-    return _send_threat(cfg, threat_id, payload, match_timeout_s)
+    key = load_threat_hmac_key(cfg, os.environ if environ is None else environ)
+    body = report.model_dump(exclude_none=True)
+    if key is not None:
+        body = sign({**body, "stamp": unix_clock()}, key)
+    return _send_threat(cfg, threat_id, to_json_bytes(body), match_timeout_s)
 
 
 def remove_threat(
@@ -395,10 +482,19 @@ def remove_threat(
     threat_id: str,
     *,
     match_timeout_s: float = 2.0,
+    environ: Mapping[str, str] | None = None,
+    unix_clock: Clock = time.time,
 ) -> bool:
-    """DELETE ``{prefix}/threats/{threat_id}`` (``mission-service threat remove``); see above."""
+    """DELETE ``{prefix}/threats/{threat_id}`` (``mission-service threat remove``); see above.
+
+    With a threat HMAC key the DELETE carries the signed ``{"delete", "stamp", "hmac"}``.
+    """
     report = ThreatReport(id=threat_id, x=0.0, y=0.0)
     problem = check_report(report, threat_id, cfg.max_radius_m)
     if problem is not None:
         raise InputError(f"threat {threat_id!r}: {problem.reason}: {problem.detail}")
-    return _send_threat(cfg, threat_id, None, match_timeout_s)
+    key = load_threat_hmac_key(cfg, os.environ if environ is None else environ)
+    attachment = None
+    if key is not None:
+        attachment = to_json_bytes(sign({"delete": threat_id, "stamp": unix_clock()}, key))
+    return _send_threat(cfg, threat_id, None, match_timeout_s, attachment)

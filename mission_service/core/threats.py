@@ -28,13 +28,28 @@ time, so the caller also passes ``received_unix_s``, the Unix time of the same i
 
 * with ``stamp``: ``expires_s = received_s + (stamp + ttl_s - received_unix_s)``;
 * without: ``expires_s = received_s + ttl_s``; without ``ttl_s`` the zone never expires.
+
+Authentication (``hmac_key`` set, ``[zenoh] threat_hmac_key_file`` / ``_env``): a report must
+carry ``"hmac": "<64 hex digits>"`` = ``HMAC-SHA256(key, canonical_payload(report))``, where the
+canonical payload is the decoded JSON object *without* its ``hmac`` field, re-encoded as
+``json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=True, allow_nan=False)``
+in ASCII (so ``{"id":"t1","radius_m":5,"stamp":1700000000.5,"x":1.5,"y":2}``: keys sorted, no
+spaces, integers as integers, floats as Python's shortest round-trip ``repr``). It must also
+carry a ``stamp`` within :data:`MAX_STAMP_SKEW_S` of the receipt (a replay window). Failures are
+rejected with reason ``hmac`` (missing, malformed or wrong tag, no stamp) or ``stale``; the tags
+are compared in constant time, before any other rule. Without a key an ``hmac`` field is ignored.
+A DELETE is authenticated the same way by its attachment, the JSON object
+``{"delete": threat_id, "stamp": unix_s, "hmac": tag}`` (:func:`check_removal`).
 """
 
 from __future__ import annotations
 
+import hashlib
+import hmac
 import json
 import math
 import re
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -51,6 +66,14 @@ DEFAULT_MAX_RADIUS_M = 100.0
 
 THREAT_ID_RE = re.compile(r"[A-Za-z0-9_.\-]{1,64}")
 """A threat id (the key's last chunk), matched with ``fullmatch``."""
+
+HMAC_FIELD = "hmac"
+"""The field of a signed report (or removal) that holds its tag."""
+
+MAX_STAMP_SKEW_S = 60.0
+"""A signed report's ``stamp`` may differ from the receipt's Unix time by at most this."""
+
+_TAG_RE = re.compile(r"[0-9a-fA-F]{64}")
 
 Extent = tuple[float, float, float, float]
 """The terrain rectangle ``(xmin, xmax, ymin, ymax)``, world metres."""
@@ -148,6 +171,70 @@ def _decode(payload: bytes) -> dict[str, Any] | Rejection:
     return data
 
 
+def canonical_payload(obj: Mapping[str, Any]) -> bytes:
+    """The signed bytes: ``obj`` without ``hmac``, ``json.dumps(sort_keys=True,
+    separators=(",", ":"), ensure_ascii=True, allow_nan=False)`` in ASCII.
+
+    Raises ValueError for a NaN or infinite number (never signed).
+    """
+    body = {k: v for k, v in obj.items() if k != HMAC_FIELD}
+    text = json.dumps(
+        body, sort_keys=True, separators=(",", ":"), ensure_ascii=True, allow_nan=False
+    )
+    return text.encode("ascii")
+
+
+def sign(obj: Mapping[str, Any], key: bytes) -> dict[str, Any]:
+    """``obj`` with ``hmac = HMAC-SHA256(key, canonical_payload(obj))`` (hex) added."""
+    tag = hmac.new(key, canonical_payload(obj), hashlib.sha256).hexdigest()
+    return {**obj, HMAC_FIELD: tag}
+
+
+def _verify(obj: Mapping[str, Any], key: bytes, received_unix_s: float) -> Rejection | None:
+    """The tag (constant-time compare), then the stamp's freshness."""
+    tag = obj.get(HMAC_FIELD)
+    if not isinstance(tag, str) or _TAG_RE.fullmatch(tag) is None:
+        return Rejection("hmac", "missing or malformed hmac")
+    try:
+        expected = hmac.new(key, canonical_payload(obj), hashlib.sha256).hexdigest()
+    except (ValueError, TypeError):
+        return Rejection("hmac", "payload cannot be canonicalised")
+    if not hmac.compare_digest(expected, tag.lower()):
+        return Rejection("hmac", "hmac does not verify")
+    stamp = obj.get("stamp")
+    if isinstance(stamp, bool) or not isinstance(stamp, int | float):
+        return Rejection("hmac", "a signed report needs a numeric stamp")
+    skew_s = received_unix_s - stamp
+    if not abs(skew_s) <= MAX_STAMP_SKEW_S:
+        return Rejection("stale", f"stamp is {skew_s:.1f} s from the receipt time")
+    return None
+
+
+def check_removal(
+    key_threat_id: str,
+    attachment: bytes,
+    *,
+    received_unix_s: float,
+    hmac_key: bytes | None = None,
+) -> Rejection | None:
+    """None when a DELETE of ``key_threat_id`` may lift the zone; never raises.
+
+    Without a key every DELETE may. With one, the attachment must be the signed object
+    ``{"delete": key_threat_id, "stamp": unix_s, "hmac": tag}`` (module docstring).
+    """
+    if hmac_key is None:
+        return None
+    decoded = _decode(bytes(attachment))
+    if isinstance(decoded, Rejection):
+        return Rejection("hmac", f"unsigned removal ({decoded.reason})")
+    problem = _verify(decoded, hmac_key, received_unix_s)
+    if problem is not None:
+        return problem
+    if decoded.get("delete") != key_threat_id or set(decoded) != {"delete", "stamp", HMAC_FIELD}:
+        return Rejection("schema", "a removal is {delete, stamp, hmac} naming its key")
+    return None
+
+
 def parse_threat(
     key_threat_id: str,
     payload: bytes,
@@ -156,24 +243,30 @@ def parse_threat(
     received_unix_s: float,
     extent: Extent,
     max_radius_m: float = DEFAULT_MAX_RADIUS_M,
+    hmac_key: bytes | None = None,
 ) -> Threat | Rejection:
     """Decode and validate one report; never raises, whatever the bytes.
 
     ``key_threat_id`` is the key after ``{prefix}/threats/``; the rules, reasons and the expiry
-    formula are in the module docstring.
+    formula are in the module docstring; with ``hmac_key`` the report must be signed.
     """
     decoded = _decode(bytes(payload))
     if isinstance(decoded, Rejection):
         return decoded
+    if hmac_key is not None:
+        problem = _verify(decoded, hmac_key, received_unix_s)
+        if problem is not None:
+            return problem
+    decoded.pop(HMAC_FIELD, None)
     try:
         report = ThreatReport.model_validate(decoded)
     except ValidationError as err:
         first = err.errors()[0]
         where = ".".join(str(p) for p in first["loc"]) or "(object)"
         return Rejection("schema", f"{where[:80]}: {first['msg']}")
-    problem = check_report(report, key_threat_id, max_radius_m)
-    if problem is not None:
-        return problem
+    rule = check_report(report, key_threat_id, max_radius_m)
+    if rule is not None:
+        return rule
     expires_s: float | None = None
     if report.ttl_s is not None:
         if report.stamp is None:
