@@ -293,6 +293,13 @@ class SitlLink:
         """Incoming messages the signing policy refused (or let through unsigned)."""
         return self._policy.counters
 
+    def _drop_buffered(self) -> None:
+        """Drop the parser's buffered bytes; keep its signing state (stream timestamps:
+        no replay window) is kept."""
+        self._rx.buf = bytearray()
+        self._rx.buf_index = 0
+        self._rx.expected_length = mavlink.HEADER_LEN_V1 + 2
+
     def _receive(self, timeout_s: float) -> None:
         readable, _, _ = select.select([self._sock], [], [], timeout_s)
         while readable and not self._stop.is_set():
@@ -307,11 +314,12 @@ class SitlLink:
         try:
             msgs = self._rx.parse_buffer(data) or []
         except Exception:  # pymavlink raises many types on garbage; none may stop the loop
-            # drop the buffered bytes but keep the signing state (stream timestamps: no replay)
             self.parse_errors += 1
-            self._rx.buf = bytearray()
-            self._rx.buf_index = 0
+            self._drop_buffered()
             return []
+        if self._rx.buf_len() > 0:  # a datagram ends inside a frame: drop the truncated tail
+            self.parse_errors += 1
+            self._drop_buffered()
         kept = [m for m in msgs if not is_signature_rejection(m)]
         good = [m for m in kept if m.get_type() != "BAD_DATA"]
         self.parse_errors += len(kept) - len(good)

@@ -72,6 +72,8 @@ class MavlinkCounters:
     """Failed sends and receives (a lost datagram, as UDP allows)."""
     parse_resets: int
     """Datagrams whose parsing raised (the parser was reset)."""
+    truncated: int
+    """Datagrams that ended inside a frame (the partial frame was dropped)."""
     unsigned_rejected: int
     """Unsigned messages dropped because signing is required."""
     bad_signature_rejected: int
@@ -159,6 +161,7 @@ class UdpMavlink:
         self._datagrams = 0
         self._socket_errors = 0
         self._parse_resets = 0
+        self._truncated = 0
 
     @property
     def counters(self) -> MavlinkCounters:
@@ -168,6 +171,7 @@ class UdpMavlink:
             datagrams=self._datagrams,
             socket_errors=self._socket_errors,
             parse_resets=self._parse_resets,
+            truncated=self._truncated,
             unsigned_rejected=sig.unsigned_rejected,
             bad_signature_rejected=sig.bad_signature_rejected,
             unsigned_accepted=sig.unsigned_accepted,
@@ -224,10 +228,19 @@ class UdpMavlink:
             msgs = self._rx.parse_buffer(data) or []
         except Exception:  # pymavlink raises bare MAVError and struct errors
             self._parse_resets += 1
-            self._rx.buf = bytearray()
-            self._rx.buf_index = 0
+            self._reset_parser()
             return []
+        if self._rx.buf_len() > 0:
+            # a datagram holds whole frames: a tail is a truncated frame, not the start of one
+            # to be completed by the next datagram (which would then be lost with it)
+            self._truncated += 1
+            self._reset_parser()
         return [m for m in msgs if not is_signature_rejection(m)]
+
+    def _reset_parser(self) -> None:
+        self._rx.buf = bytearray()
+        self._rx.buf_index = 0
+        self._rx.expected_length = mavlink2.HEADER_LEN_V1 + 2
 
     def _is_from_peer(self, msg: Any) -> bool:
         if msg.get_type() == "BAD_DATA":
