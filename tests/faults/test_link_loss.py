@@ -9,6 +9,7 @@ its true state and mode (``--log``), and the terrain.
 from __future__ import annotations
 
 import csv
+import itertools
 import math
 import time
 from pathlib import Path
@@ -62,11 +63,11 @@ def test_short_gap_is_bridged_and_long_gap_resumes_from_here(tmp_path: Path) -> 
     rows = f.rows()
     # Short gap: rows keep coming at the loop rate through it (flown on the prediction).
     around = [r.t for r in rows if t_gap - 0.2 <= r.t <= t_gap + 0.6]
-    assert max(b - a for a, b in zip(around, around[1:], strict=False)) < 0.1
+    assert max(b - a for a, b in itertools.pairwise(around)) < 0.1
     # Long gap: streaming stopped within link_loss_s (+ one supervisor period) of the cut ...
     assert lost["t"] - t_cut <= 0.5 + 0.15
     after_cut = [r.t for r in rows if r.t > t_cut]
-    silent = [b - a for a, b in zip(after_cut, after_cut[1:], strict=False)]
+    silent = [b - a for a, b in itertools.pairwise(after_cut)]
     assert max(silent) >= 2.0 - 0.5 - 0.3, "the service kept streaming through the outage"
     last_before = max(r.t for r in rows if r.t <= t_cut + 0.6)
     assert last_before <= t_cut + 0.5 + 0.05
