@@ -59,30 +59,35 @@ def demo_config(mavlink_port: int, zenoh_port: int, **mission: Any) -> Config:
     )
 
 
-def start_stub(cfg: Config, extra_args: tuple[str, ...] = ()) -> subprocess.Popen[bytes]:
-    """The SITL stub as a child process, dialling the service's MAVLink port."""
-    port = cfg.mavlink.url.rsplit(":", 1)[1]
+def stub_command(
+    cfg: Config, port: int, extra_args: tuple[str, ...] = (), module: str = "sitl_stub"
+) -> list[str]:
+    """The SITL stub's command line for a config, dialling ``udpout:127.0.0.1:port``."""
     hx, hy = cfg.mission.home_xy
     terrain = cfg.mission.terrain if cfg.mission.terrain is not None else BUNDLED_TERRAIN
+    return [
+        sys.executable,
+        "-m",
+        module,
+        "--mavlink",
+        f"udpout:127.0.0.1:{port}",
+        "--terrain",
+        str(terrain),
+        "--home",
+        f"{hx},{hy}",
+        "--autopilot",
+        cfg.mavlink.autopilot,
+        "--hover-thrust",
+        str(cfg.vehicle.hover_thrust),
+        *extra_args,
+    ]
+
+
+def start_stub(cfg: Config, extra_args: tuple[str, ...] = ()) -> subprocess.Popen[bytes]:
+    """The SITL stub as a child process, dialling the service's MAVLink port."""
+    port = int(cfg.mavlink.url.rsplit(":", 1)[1])
     return subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "sitl_stub",
-            "--mavlink",
-            f"udpout:127.0.0.1:{port}",
-            "--terrain",
-            str(terrain),
-            "--home",
-            f"{hx},{hy}",
-            "--autopilot",
-            cfg.mavlink.autopilot,
-            "--hover-thrust",
-            str(cfg.vehicle.hover_thrust),
-            *extra_args,
-        ],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
+        stub_command(cfg, port, extra_args), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
     )
 
 

@@ -22,12 +22,11 @@ from pathlib import Path
 from typing import Any
 
 from mission_service.adapters.flight_log import read_flight_log
-from mission_service.adapters.terrain_files import BUNDLED_TERRAIN
 from mission_service.config import Config, config_from_mapping
 from mission_service.core.controller import FlightController
 from mission_service.core.metrics import LogRow
 from mission_service.core.terrain import Terrain
-from mission_service.demo import demo_config, free_port, stop_process
+from mission_service.demo import demo_config, free_port, stop_process, stub_command
 from mission_service.mission_setup import MissionSetup, load_mission
 from mission_service.service import MissionService
 from sitl_stub.relay import UdpRelay
@@ -50,28 +49,6 @@ def flight_config(
         data[section] = {**data[section], **(extra or {})}
     data = {k: {kk: vv for kk, vv in v.items() if vv is not None} for k, v in data.items()}
     return config_from_mapping(data)
-
-
-def stub_command(cfg: Config, port: int, extra_args: tuple[str, ...], module: str) -> list[str]:
-    """The stub's command line for a config, dialling ``127.0.0.1:port``."""
-    hx, hy = cfg.mission.home_xy
-    terrain = cfg.mission.terrain if cfg.mission.terrain is not None else BUNDLED_TERRAIN
-    return [
-        sys.executable,
-        "-m",
-        module,
-        "--mavlink",
-        f"udpout:127.0.0.1:{port}",
-        "--terrain",
-        str(terrain),
-        "--home",
-        f"{hx},{hy}",
-        "--autopilot",
-        cfg.mavlink.autopilot,
-        "--hover-thrust",
-        str(cfg.vehicle.hover_thrust),
-        *extra_args,
-    ]
 
 
 @dataclass
