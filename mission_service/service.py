@@ -50,7 +50,8 @@ from mission_service.core.mission import MissionInputs, MissionState, Phase, adv
 from mission_service.core.profiles import ReferenceSource, braking_point, quintic_to_rest
 from mission_service.core.rotations import yaw_of_quat
 from mission_service.core.route import RoutePlanner
-from mission_service.core.threats import Rejection, ThreatBook, parse_threat
+from mission_service.core.threats import Rejection, ThreatBook, check_removal, parse_threat
+from mission_service.errors import InputError
 from mission_service.mission_setup import MissionSetup
 from mission_service.planner_worker import PlannerWorker, PlanRequest, PlanResult
 from mission_service.simulate import log_row
@@ -645,7 +646,7 @@ class MissionService:
 
     def _start_link(self) -> AutopilotLink:
         m = self.cfg.mavlink
-        endpoint = UdpMavlink(m.url, m.system_id, m.component_id)
+        endpoint = UdpMavlink.from_config(m)
         link = AutopilotLink(endpoint, m.system_id, self.clock, on_statustext=self._on_statustext)
         link.start()
         self.link = link
@@ -742,6 +743,16 @@ class MissionService:
         for ev in self.bus.drain_threat_events():
             received = ev.received_s - self.t_origin_s
             if ev.kind == "delete":
+                refused = check_removal(
+                    ev.threat_id,
+                    ev.attachment,
+                    received_unix_s=ev.received_unix_s,
+                    hmac_key=self.bus.threat_hmac_key,
+                )
+                if refused is not None:
+                    self.book.reject(refused)
+                    log.warning("threat removal rejected: %s %s", refused.reason, refused.detail)
+                    continue
                 if self.book.remove(ev.threat_id):
                     changes.append((ev.threat_id, received))
                     self._event("threat_removed", id=ev.threat_id)
@@ -753,6 +764,7 @@ class MissionService:
                 received_unix_s=ev.received_unix_s,
                 extent=extent,
                 max_radius_m=self.cfg.zenoh.max_radius_m,
+                hmac_key=self.bus.threat_hmac_key,
             )
             if isinstance(parsed, Rejection):
                 self.book.reject(parsed)
@@ -918,6 +930,8 @@ class MissionService:
             self._say(f"mission ended: {err}")
             print(f"mission-service: {err}", file=sys.stderr)
             return EXIT_MISSION_ENDED
+        except InputError:
+            raise  # a bad config or file: the CLI says which and exits 2
         except Exception as err:  # a bug or a broken adapter: say so, hand back, exit 3
             log.exception("mission service failed")
             print(f"mission-service: internal error: {type(err).__name__}: {err}", file=sys.stderr)
