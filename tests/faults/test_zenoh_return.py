@@ -1,0 +1,74 @@
+"""The Zenoh side goes away and comes back; the flight goes on.
+
+The service's config names a ``connect`` endpoint that nobody listens on at start-up (a router
+or peer that is down). Mid-flight a peer appears there and reports a threat, leaves, and a new
+peer on the same endpoint reports another one on the path ahead: both arrive over the service's
+own retried connection, and the second is avoided.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import socket
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from mission_service.adapters.zenoh_bus import zenoh_config
+from mission_service.config import Config
+from mission_service.demo import free_port
+from tests.flight_harness import flight
+
+pytestmark = pytest.mark.slow
+
+
+def _peer_publish(cfg: Config, endpoint: str, threat: dict[str, float | str]) -> zenoh.Session:
+    """A peer listening on ``endpoint`` only (it never dials the service) that puts one report."""
+    session = zenoh.open(zenoh_config("peer", [endpoint], []))
+    session.put(f"{cfg.zenoh.prefix}/threats/{threat['id']}", json.dumps(threat).encode())
+    return session
+
+
+def test_threats_flow_once_the_peer_is_back_and_after_it_restarts(tmp_path: Path) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
+    with flight(tmp_path, zenoh={"connect": [endpoint]}) as f:
+        f.wait_until("tracking", lambda: f.progress() > 0.15)
+        # The first peer appears: its (repeated) report reaches the service through the
+        # service's own connect retries.
+        first = {"id": "far", "x": 5.0, "y": 45.0, "radius_m": 2.0}
+        peer = _peer_publish(f.cfg, endpoint, first)
+        try:
+            deadline = time.monotonic() + 20.0
+            while not any(t.id == "far" for t in f.service.book.active()):
+                assert time.monotonic() < deadline, "no threat through the late connect endpoint"
+                peer.put(f"{f.cfg.zenoh.prefix}/threats/far", json.dumps(first).encode())
+                time.sleep(0.25)
+        finally:
+            peer.close()  # type: ignore[no-untyped-call]
+        assert f.thread.is_alive()
+        # The peer restarts on the same endpoint; a threat on the path ahead.
+        plan = f.service.plans[-1]["waypoints"]
+        tx, ty = plan[int(len(plan) * 0.7)][:2]
+        second = {"id": "ahead", "x": tx, "y": ty, "radius_m": 5.0}
+        peer = _peer_publish(f.cfg, endpoint, second)
+        try:
+            deadline = time.monotonic() + 20.0
+            while not any(t.id == "ahead" for t in f.service.book.active()):
+                assert time.monotonic() < deadline, "no threat after the peer restarted"
+                peer.put(f"{f.cfg.zenoh.prefix}/threats/ahead", json.dumps(second).encode())
+                time.sleep(0.25)
+        finally:
+            peer.close()  # type: ignore[no-untyped-call]
+        code = f.finish()
+    assert code == 0
+    s = f.summary()
+    assert s["reached_goal"] is True
+    assert {t["id"] for t in s["threats"]} == {"far", "ahead"}
+    assert "ahead" in [r["threat_id"] for r in s["replans"]]
+    rows = f.rows()
+    version = max(r.plan_version for r in rows)
+    flown = [r for r in rows if r.phase in ("track", "hold") and r.plan_version == version]
+    assert min(math.hypot(r.x - tx, r.y - ty) for r in flown) >= 5.0
