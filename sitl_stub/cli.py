@@ -13,6 +13,7 @@ Bad input exits 2 with one line on stderr; SIGINT / SIGTERM stop it cleanly (exi
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import signal
 import sys
@@ -27,7 +28,7 @@ from mission_service.adapters.terrain_files import load_terrain
 from mission_service.core.terrain import Terrain
 from mission_service.errors import InputError
 from sitl_stub.autopilot import Autopilot, AutopilotConfig, Flavour
-from sitl_stub.dynamics import GroundFn, QuadState, Simulator, flat_ground
+from sitl_stub.dynamics import GroundFn, QuadState, Simulator, flat_ground, quat_from_yaw
 from sitl_stub.link import SitlLink
 from sitl_stub.params import VehicleParams
 
@@ -57,6 +58,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="sitl-stub", description=__doc__.splitlines()[0])
     p.add_argument("--mavlink", default="udpout:127.0.0.1:14540", help="udpin:/udpout:HOST:PORT")
     p.add_argument("--start", default="0,0", help="X,Y[,Z] ENU metres local to the origin")
+    p.add_argument(
+        "--yaw-deg",
+        type=float,
+        default=0.0,
+        help="heading at boot, ENU degrees from east counter-clockwise (NED yaw = 90 - it)",
+    )
     p.add_argument("--autopilot", choices=[f.value for f in Flavour], default="px4")
     p.add_argument("--hover-thrust", type=float, default=0.5)
     p.add_argument("--offboard-loss-s", type=float, default=1.0, help="PX4 COM_OF_LOSS_T")
@@ -112,7 +119,12 @@ def build_link(args: argparse.Namespace) -> SitlLink:
         ground = terrain_ground(terrain, home_x, home_y)
     start = _floats("--start", args.start, (2, 3))
     height = start[2] if len(start) == 3 else -np.inf
-    state = QuadState(position_ned_m=np.array([start[1], start[0], -height]))
+    if not math.isfinite(args.yaw_deg):
+        raise InputError(f"--yaw-deg {args.yaw_deg}: must be finite")
+    state = QuadState(
+        position_ned_m=np.array([start[1], start[0], -height]),
+        attitude_q=quat_from_yaw(math.radians(90.0 - args.yaw_deg)),
+    )
     config = AutopilotConfig(flavour=Flavour(args.autopilot), offboard_loss_s=args.offboard_loss_s)
     try:
         sim = Simulator(

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import signal
 import socket
 import subprocess
@@ -101,3 +102,25 @@ def test_sigterm_mid_flight_holds_flushes_and_exits_0(tmp_path: Path) -> None:
     with stub_log.open() as fh:
         last = list(csv.DictReader(fh))[-1]
     assert last["mode"] == "AUTO.LOITER" and last["armed"] == "1"
+
+
+def test_a_vehicle_booted_at_another_heading_keeps_it(tmp_path: Path) -> None:
+    """No ``[mission] yaw_deg``: the take-off heading is kept for the whole flight."""
+    stub_log = tmp_path / "stub.csv"
+    boot_yaw_enu_deg = 120.0
+    with flight(
+        tmp_path,
+        mission=SHORT,
+        stub_args=("--yaw-deg", str(boot_yaw_enu_deg), "--log", str(stub_log)),
+    ) as f:
+        assert f.finish() == 0
+    with stub_log.open() as fh:
+        rows = [r for r in csv.DictReader(fh) if r["mode"] == "OFFBOARD"]
+    assert len(rows) > 200
+    worst = 0.0
+    for r in rows:
+        qw, qx, qy, qz = (float(r[k]) for k in ("qw", "qx", "qy", "qz"))
+        yaw_ned = math.atan2(2 * (qw * qz + qx * qy), 1 - 2 * (qy * qy + qz * qz))
+        yaw_enu = math.degrees(math.pi / 2 - yaw_ned)
+        worst = max(worst, abs((yaw_enu - boot_yaw_enu_deg + 180.0) % 360.0 - 180.0))
+    assert worst < 5.0, f"heading wandered {worst:.1f} deg from the take-off heading"
