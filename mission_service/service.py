@@ -80,6 +80,10 @@ BRAKE_LOOKAHEAD_S = 2.0
 MODE_CHANGE_GRACE_S = 1.5
 LEAD_MARGIN_S = 0.015
 """A replan's switch time is now + lead: 1.5 x the worker's last plan + build time + this."""
+SUPERVISOR_TICK_S = 0.02
+"""The supervisor's idle period (it wakes earlier for a threat report)."""
+SUPERVISOR_FAST_S = 0.002
+"""Its period while a replan is outstanding (the answer is polled from the worker's pipe)."""
 GIL_SWITCH_INTERVAL_S = 0.0005
 """Python's default 5 ms hand-over would add up to 5 ms of jitter to the control thread."""
 
@@ -559,6 +563,7 @@ class MissionService:
         self.events: list[dict[str, Any]] = []
         self._stop_requested = threading.Event()
         self._version = 0
+        self._answered_version = 0
         self._requests: dict[int, PlanRequest] = {}
         self._reported_switches = 0
         self._lead_s = 0.05
@@ -834,6 +839,7 @@ class MissionService:
             self._update_lead((res.plan_ms + res.build_ms) / 1e3)
             if req.version != self._version:
                 continue  # superseded by a newer request
+            self._answered_version = req.version
             if res.error is not None or res.trajectory is None or res.path is None:
                 self.counters.no_path += 1
                 loop.brake_now(blocked=True)
@@ -993,7 +999,11 @@ class MissionService:
             done = loop.mission.phase is Phase.DONE
             if done and self._finish_landing(link, loop) and not self.stay:
                 return EXIT_OK
-            time.sleep(0.02)
+            # Wake at once for a threat report; poll fast while a replan is being computed,
+            # so neither waits for the next tick (both count in the replan latency).
+            waiting_for_plan = self._answered_version != self._version
+            assert self.bus is not None
+            self.bus.wait_for_threats(SUPERVISOR_FAST_S if waiting_for_plan else SUPERVISOR_TICK_S)
 
     def _supervise(self, link: AutopilotLink, loop: ControlLoop, tel: Telemetry) -> None:
         """The exit conditions, each reported as an event first. The loop stops commanding

@@ -208,6 +208,7 @@ class ThreatInbox:
         self._pending: dict[str, ThreatEvent] = {}
         self._coalesced = 0
         self._dropped = 0
+        self._arrived = threading.Event()
 
     def push(self, event: ThreatEvent) -> None:
         """Keep ``event`` as its key's newest; drop it if the key is new and the inbox is full."""
@@ -218,6 +219,11 @@ class ThreatInbox:
                 self._dropped += 1
                 return
             self._pending[event.key] = event
+        self._arrived.set()
+
+    def wait(self, timeout_s: float) -> bool:
+        """Block until an event is pending or ``timeout_s`` passes; True when one is."""
+        return self._arrived.wait(timeout_s)
 
     def count_drop(self) -> None:
         """Count an event lost before it could be pushed."""
@@ -229,6 +235,7 @@ class ThreatInbox:
         with self._lock:
             events = list(self._pending.values())
             self._pending.clear()
+            self._arrived.clear()
         return events
 
     def stats(self) -> InboxStats:
@@ -373,6 +380,11 @@ class ZenohBus:
             query.reply_err(f"status unavailable: {type(err).__name__}: {err}".encode())
             return
         query.reply(f"{self.vehicle_key}/status", payload, encoding=_JSON)
+
+    def wait_for_threats(self, timeout_s: float) -> bool:
+        """Sleep until a threat event arrives (True) or ``timeout_s`` passes (False): a caller
+        that polls with this reacts to a report at once instead of at its next tick."""
+        return self._inbox.wait(timeout_s)
 
     def drain_threat_events(self) -> list[ThreatEvent]:
         """Every threat event received since the last drain (newest per key)."""
