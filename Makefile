@@ -24,7 +24,7 @@ lint: $(STAMP)
 	$(BIN)/mypy
 
 test: lint
-	$(BIN)/pytest -q
+	$(BIN)/pytest -q -n 3
 
 test-fast: lint
 	$(BIN)/pytest -q -m "not slow"

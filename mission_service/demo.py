@@ -290,6 +290,9 @@ def run_demo(out_dir: Path) -> int:
             script.close()
         stop_process(stub)
     summary = json.loads((out_dir / "summary.json").read_text())
+    if summary.get("rows", 0) == 0:
+        show("the mission never flew: no flight log, no figures")
+        return max(code, 1)
     try:
         from mission_service.report import write_report
 

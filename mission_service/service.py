@@ -17,6 +17,7 @@ reference, or brakes when that one leads into the new zone.
 
 from __future__ import annotations
 
+import gc
 import logging
 import math
 import signal
@@ -930,6 +931,13 @@ class MissionService:
     def run(self) -> int:
         """Fly the mission; 0 when complete, 3 when it ended otherwise (reason logged)."""
         sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
+        # A full garbage collection walks every tracked object: with numpy, scipy, zenoh and
+        # pymavlink's dialect loaded that is ~115,000 objects and 50 ms holding the GIL, twice a
+        # second at this loop's allocation rate (measured). Everything alive now is permanent:
+        # frozen objects are never scanned again, so a collection only walks what the flight
+        # allocates.
+        gc.collect()
+        gc.freeze()
         try:
             return self._run()
         except MissionEndedError as err:
