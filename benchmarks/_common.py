@@ -8,7 +8,9 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
+import sys
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -132,3 +134,50 @@ def run_measuring_peak_rss(argv: Sequence[str], timeout_s: float = 600.0) -> tup
     if proc.returncode != 0:
         raise RuntimeError(f"{' '.join(argv)} exited with {proc.returncode}")
     return out, usage.ru_maxrss / 1024.0
+
+
+_PROBE_CODE = r"""
+import json, signal, sys, time
+rate = float(sys.argv[1]); period = 1.0 / rate; late = []
+stop = []
+signal.signal(signal.SIGTERM, lambda *a: stop.append(1))
+deadline = time.monotonic()
+while not stop:
+    now = time.monotonic()
+    if now < deadline:
+        time.sleep(deadline - now)
+        continue
+    late.append((now - deadline) * 1e6)
+    deadline += period
+    if now - deadline > period:
+        deadline = now + period
+late.sort()
+n = len(late)
+print(json.dumps({"ticks": n, "p99_us": late[int(0.99 * (n - 1))] if n else None,
+                  "max_us": late[-1] if n else None}))
+"""
+
+
+class SleepProbe:
+    """A baseline for loop jitter: a separate process that only sleeps to deadlines at
+    ``rate_hz`` and measures its own lateness, run beside whatever is being measured. On a
+    machine that pauses processes (a shared VM), the service cannot beat this number."""
+
+    def __init__(self, rate_hz: float) -> None:
+        self.rate_hz = rate_hz
+        self.result: dict[str, float | None] = {}
+        self._proc: subprocess.Popen[str] | None = None
+
+    def __enter__(self) -> SleepProbe:
+        self._proc = subprocess.Popen(
+            [sys.executable, "-c", _PROBE_CODE, str(self.rate_hz)],
+            stdout=subprocess.PIPE,
+            text=True,
+        )
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        assert self._proc is not None
+        self._proc.send_signal(signal.SIGTERM)
+        out, _ = self._proc.communicate(timeout=10.0)
+        self.result = json.loads(out.strip().splitlines()[-1]) if out.strip() else {}

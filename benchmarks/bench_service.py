@@ -48,7 +48,7 @@ from typing import Any
 
 import numpy as np
 import zenoh
-from _common import format_table, stats_ms, write_json
+from _common import SleepProbe, format_table, stats_ms, write_json
 
 from mission_service.adapters.flight_log import read_flight_log
 from mission_service.adapters.zenoh_bus import zenoh_config
@@ -269,6 +269,8 @@ class MissionRun:
     changes: list[Change]
     wall_s: float
     stub_stderr: list[str] = field(default_factory=list)
+    baseline: dict[str, Any] = field(default_factory=dict)
+    """The :class:`SleepProbe` beside the mission: the machine's own wake-up lateness."""
 
 
 @contextmanager
@@ -301,7 +303,8 @@ def fly_mission(name: str, cfg: Config, out_dir: Path, policy: ThreatPolicy | No
     thread = threading.Thread(target=lambda: result.append(service.run()), name="service")
     driver: ThreatDriver | None = None
     t0 = time.monotonic()
-    with _stub(cfg) as tail:
+    probe = SleepProbe(cfg.mpc.rate_hz)
+    with _stub(cfg) as tail, probe:
         thread.start()
         try:
             if policy is not None:
@@ -331,6 +334,7 @@ def fly_mission(name: str, cfg: Config, out_dir: Path, policy: ThreatPolicy | No
         driver.changes if driver else [],
         time.monotonic() - t0,
         list(tail),
+        probe.result,
     )
 
 
@@ -421,6 +425,8 @@ def mission_result(run: MissionRun, planner: GridPlanner | None) -> dict[str, An
         "reports_sent": len(run.changes),
         "loop": loop,
         "jitter_p99_us": loop.get("jitter_us", {}).get("p99"),
+        "baseline_jitter_p99_us": run.baseline.get("p99_us"),
+        "baseline_jitter_max_us": run.baseline.get("max_us"),
         "period_median_us": loop.get("period_us", {}).get("median"),
         "period_p99_us": loop.get("period_us", {}).get("p99"),
         "replans_late": s.get("status", {}).get("counters", {}).get("replans_late"),
@@ -497,6 +503,7 @@ def _row(e: dict[str, Any]) -> dict[str, object]:
         "worker_p95_ms": ms("worker_ms", "p95_ms"),
         "lat-plan_p95": e.get("latency_p95_minus_plan_p95_ms", "-"),
         "jit_p99_us": e["jitter_p99_us"],
+        "base_p99_us": e["baseline_jitter_p99_us"],
         "per_med_us": e["period_median_us"],
         "per_p99_us": e["period_p99_us"],
         "dev_in_us": split.get("period_dev_p99_us_in_replans") or "-",

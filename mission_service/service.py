@@ -48,7 +48,12 @@ from mission_service.core.controller import ControlCommand, FlightController
 from mission_service.core.flatness import attitude_rate_setpoint
 from mission_service.core.metrics import LogRow, ReplanRecord, ThreatRecord, summarize
 from mission_service.core.mission import MissionInputs, MissionState, Phase, advance, set_blocked
-from mission_service.core.profiles import ReferenceSource, braking_point, quintic_to_rest
+from mission_service.core.profiles import (
+    ReferenceSource,
+    blend_onto,
+    braking_point,
+    quintic_to_rest,
+)
 from mission_service.core.rotations import yaw_of_quat
 from mission_service.core.route import RoutePlanner
 from mission_service.core.threats import Rejection, ThreatBook, check_removal, parse_threat
@@ -80,7 +85,10 @@ LAND_BELOW_GROUND_M = 0.3
 BRAKE_LOOKAHEAD_S = 2.0
 MODE_CHANGE_GRACE_S = 1.5
 LEAD_MARGIN_S = 0.015
-"""A replan's switch time is now + lead: 1.5 x the worker's last plan + build time + this."""
+"""A replan's switch time is now + lead: the worker's last plan + build time + this. An answer
+that comes later is blended in (``core.profiles.blend_onto``) instead of planned again."""
+LATE_MARGIN_S = 0.04
+"""A late answer is joined this far ahead (two ticks at 50 Hz), so the loop swaps on time."""
 SUPERVISOR_TICK_S = 0.02
 """The supervisor's idle period (it wakes earlier for a threat report)."""
 SUPERVISOR_FAST_S = 0.002
@@ -846,16 +854,29 @@ class MissionService:
                 loop.brake_now(blocked=True)
                 self._event("no_path", reason=res.error or "", threat=req.threat_id)
                 continue
-            if req.initial is not None and self.now() > req.t_switch_s:
-                self.counters.replans_late += 1
-                self._replan_late(loop, req)
-                continue
             reference: ReferenceSource = res.trajectory
+            t_switch = req.t_switch_s
+            if req.initial is not None and self.now() > req.t_switch_s - LATE_MARGIN_S:
+                # Arrived after (or too close to) its switch time: join it from the reference
+                # being flown, a few ticks from now, with a blend; no second plan.
+                self.counters.replans_late += 1
+                t_switch = self.now() + LATE_MARGIN_S
+                p0, v0, a0 = loop.current_reference_state(t_switch)
+                lim = self.setup.route.limits
+                reference = blend_onto(
+                    res.trajectory,
+                    t_switch,
+                    p0,
+                    v0,
+                    a0,
+                    acc_max_m_s2=0.3 * lim.acc_xy_max_m_s2,
+                    jerk_max_m_s3=0.3 * lim.jerk_max_m_s3,
+                )
             loop.schedule(
                 PendingSwitch(
                     req.version,
                     reference,
-                    req.t_switch_s,
+                    t_switch,
                     req.received_s,
                     req.threat_id,
                     req.reason,
@@ -871,27 +892,7 @@ class MissionService:
             )
 
     def _update_lead(self, work_s: float) -> None:
-        self._lead_s = 1.5 * work_s + LEAD_MARGIN_S
-
-    def _replan_late(self, loop: ControlLoop, req: PlanRequest) -> None:
-        assert self.worker is not None
-        t = self.now()
-        lead = max(self._lead_s, 2.0 * (t - req.received_s))
-        initial = loop.current_reference_state(t + lead)
-        self._version += 1
-        again = PlanRequest(
-            self._version,
-            req.reason,
-            req.threat_id,
-            (float(initial[0][0]), float(initial[0][1])),
-            req.goal_xy,
-            req.no_fly,
-            t + lead,
-            initial,
-            req.received_s,
-        )
-        self._requests[again.version] = again
-        self.worker.submit(again)
+        self._lead_s = work_s + LEAD_MARGIN_S
 
     def _record_plan(
         self,

@@ -172,3 +172,96 @@ def braking_point(p0: FloatArray, v0: FloatArray, acc_m_s2: float) -> FloatArray
     """Where a stop at constant deceleration ``acc_m_s2`` ends: ``p0 + v0 |v0| / (2 a)``."""
     v = np.asarray(v0, dtype=np.float64)
     return np.asarray(p0, dtype=np.float64) + v * float(np.linalg.norm(v)) / (2.0 * acc_m_s2)
+
+
+@dataclass(frozen=True, eq=False)
+class BlendedReference:
+    """``base`` plus a correction ``e(tau)`` that fades out over ``duration_s``.
+
+    ``e`` is the quintic with ``(e, e', e'')(0) = (p0, v0, a0) - base(start_s)`` and
+    ``(e, e', e'')(T) = 0``, so the blended reference starts exactly at the state it is joined
+    from and is ``base`` itself after ``start_s + T``. It joins a plan that arrived after its
+    switch time to the reference being flown, without a jump and without planning again.
+    """
+
+    base: ReferenceSource
+    start_s: float
+    duration_s: float
+    coefficients: FloatArray
+
+    @property
+    def t0_s(self) -> float:
+        """The join time."""
+        return self.start_s
+
+    @property
+    def t_end_s(self) -> float:
+        """The base's end (or the blend's, if later)."""
+        return max(self.base.t_end_s, self.start_s + self.duration_s)
+
+    def _correction(self, ts: ArrayLike) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        t = np.atleast_1d(np.asarray(ts, dtype=np.float64))
+        tau = np.clip(t - self.start_s, 0.0, self.duration_s)
+        on = ((t >= self.start_s) & (t < self.start_s + self.duration_s))[:, None]
+        p, v, a, j = _derivatives(self.coefficients, tau)
+        return (
+            np.where(on, p, 0.0),
+            np.where(on, v, 0.0),
+            np.where(on, a, 0.0),
+            np.where(on, j, 0.0),
+        )
+
+    def sample(self, t_s: float) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        """``(p, v, a, j)`` of base + correction at ``t_s``."""
+        base = self.base.sample(t_s)
+        corr = self._correction(np.array([t_s]))
+        p, v, a, j = (b + c[0] for b, c in zip(base, corr, strict=True))
+        return p, v, a, j
+
+    def window(
+        self, t0_s: float, dt_s: float, horizon: int, tracking_bound_m: float
+    ) -> ReferenceWindow:
+        """The base's window with the correction added; the base's floor (the correction is
+        within the tracking bound the floor is max-filtered over)."""
+        w = self.base.window(t0_s, dt_s, horizon, tracking_bound_m)
+        ep, ev, ea, _ = self._correction(t0_s + dt_s * np.arange(horizon + 1))
+        return ReferenceWindow(
+            t0_s,
+            dt_s,
+            w.position_m + ep,
+            w.velocity_m_s + ev,
+            w.acceleration_m_s2 + ea,
+            w.floor_z_m,
+        )
+
+    def path_deviation_m(self, xy_m: FloatArray) -> FloatArray:
+        """The base's deviation measure (the plan in force)."""
+        return self.base.path_deviation_m(xy_m)
+
+
+def blend_onto(
+    base: ReferenceSource,
+    t_s: float,
+    p0: FloatArray,
+    v0: FloatArray,
+    a0: FloatArray,
+    *,
+    acc_max_m_s2: float,
+    jerk_max_m_s3: float,
+    min_duration_s: float = 0.5,
+) -> BlendedReference:
+    """Join ``base`` from the state ``(p0, v0, a0)`` at ``t_s``: the shortest blend (grown by
+    10 % steps from ``min_duration_s``) whose correction stays within ``acc_max_m_s2`` and
+    ``jerk_max_m_s3`` per axis (on top of the base's own)."""
+    bp, bv, ba, _ = base.sample(t_s)
+    e0, ev0, ea0 = (np.asarray(x, dtype=np.float64) - b for x, b in ((p0, bp), (v0, bv), (a0, ba)))
+    zero = np.zeros(3)
+    T = min_duration_s
+    for _ in range(200):
+        c = _quintic(e0, ev0, ea0, zero, T)
+        _, _, a, j = _derivatives(c, np.linspace(0.0, T, _SAMPLES))
+        a_ok = float(np.abs(a[1:]).max()) <= max(acc_max_m_s2, float(np.abs(ea0).max()))
+        if a_ok and float(np.abs(j).max()) <= jerk_max_m_s3:
+            break
+        T *= 1.1
+    return BlendedReference(base, t_s, T, c)

@@ -9,6 +9,7 @@ import pytest
 from mission_service.core.profiles import (
     NO_FLOOR_M,
     QuinticSegment,
+    blend_onto,
     braking_point,
     quintic_to_rest,
 )
@@ -157,3 +158,41 @@ def test_braking_point_matches_integrated_constant_deceleration() -> None:
     # p(t) = p0 + v0 t - a d t^2 / 2 evaluated at the stop time.
     integrated = p0 + v0 * t_stop - 0.5 * acc * direction * t_stop**2
     np.testing.assert_allclose(braking_point(p0, v0, acc), integrated, atol=1e-12)
+
+
+def test_blend_joins_a_late_plan_without_a_jump_and_becomes_it() -> None:
+    # The base: a straight line at 2 m/s along x from t = 0 (a "new plan" that started earlier).
+    base = quintic_to_rest(
+        0.0,
+        np.zeros(3),
+        np.array([2.0, 0.0, 0.0]),
+        np.zeros(3),
+        np.array([40.0, 0.0, 5.0]),
+        speed_max_m_s=2.0,
+        acc_max_m_s2=2.0,
+        jerk_max_m_s3=10.0,
+    )
+    # The state flown when it arrives: 0.4 m off to the side, moving diagonally.
+    t_join = 3.0
+    p0 = base.sample(t_join)[0] + np.array([0.0, 0.4, 0.1])
+    v0 = np.array([1.6, 1.0, 0.0])
+    a0 = np.array([0.2, -0.5, 0.0])
+    ref = blend_onto(base, t_join, p0, v0, a0, acc_max_m_s2=2.0, jerk_max_m_s3=20.0)
+    p, v, a, _ = ref.sample(t_join)
+    np.testing.assert_allclose(p, p0, atol=1e-12)
+    np.testing.assert_allclose(v, v0, atol=1e-12)
+    np.testing.assert_allclose(a, a0, atol=1e-12)
+    after = t_join + ref.duration_s + 0.1
+    for got, want in zip(ref.sample(after), base.sample(after), strict=True):
+        np.testing.assert_allclose(got, want, atol=1e-12)
+    # Finite differences of the blended position give its velocity and acceleration.
+    h = 1e-4
+    for t in np.linspace(t_join + 0.01, t_join + ref.duration_s - 0.01, 25):
+        pm, pp = ref.sample(t - h)[0], ref.sample(t + h)[0]
+        p_, v_, a_, _ = ref.sample(t)
+        np.testing.assert_allclose((pp - pm) / (2 * h), v_, atol=1e-6)
+        np.testing.assert_allclose((pp - 2 * p_ + pm) / h**2, a_, atol=1e-3)
+    # The window's rows are the sampled reference, with the base's floor.
+    w = ref.window(t_join, 0.1, 5, 0.3)
+    for k in range(6):
+        np.testing.assert_allclose(w.position_m[k], ref.sample(t_join + 0.1 * k)[0], atol=1e-12)
