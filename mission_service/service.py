@@ -84,11 +84,11 @@ LAND_BELOW_GROUND_M = 0.3
 """The landing reference ends this far below the terrain, so touchdown is certain."""
 BRAKE_LOOKAHEAD_S = 2.0
 MODE_CHANGE_GRACE_S = 1.5
-LEAD_MARGIN_S = 0.015
+LEAD_MARGIN_S = 0.005
 """A replan's switch time is now + lead: the worker's last plan + build time + this. An answer
 that comes later is blended in (``core.profiles.blend_onto``) instead of planned again."""
-LATE_MARGIN_S = 0.04
-"""A late answer is joined this far ahead (two ticks at 50 Hz), so the loop swaps on time."""
+LATE_TICKS = 2
+"""A late answer is joined this many control periods ahead, so the loop swaps on time."""
 SUPERVISOR_TICK_S = 0.02
 """The supervisor's idle period (it wakes earlier for a threat report)."""
 SUPERVISOR_FAST_S = 0.002
@@ -856,11 +856,12 @@ class MissionService:
                 continue
             reference: ReferenceSource = res.trajectory
             t_switch = req.t_switch_s
-            if req.initial is not None and self.now() > req.t_switch_s - LATE_MARGIN_S:
+            late_margin_s = LATE_TICKS * self.setup.mpc.period_s
+            if req.initial is not None and self.now() > req.t_switch_s - late_margin_s:
                 # Arrived after (or too close to) its switch time: join it from the reference
                 # being flown, a few ticks from now, with a blend; no second plan.
                 self.counters.replans_late += 1
-                t_switch = self.now() + LATE_MARGIN_S
+                t_switch = self.now() + late_margin_s
                 p0, v0, a0 = loop.current_reference_state(t_switch)
                 lim = self.setup.route.limits
                 reference = blend_onto(
