@@ -8,7 +8,7 @@ import select
 import socket
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
@@ -17,20 +17,12 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from mission_service.adapters.autopilot_link import AutopilotLink
 from mission_service.adapters.mavlink_udp import UdpMavlink
+from tests.support import wait_for
 
 pytestmark = pytest.mark.timeout(60)
 
 ARMED = mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
 ARM = mavlink2.MAV_CMD_COMPONENT_ARM_DISARM
-
-
-def _wait_for(condition: Callable[[], bool], timeout_s: float = 3.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if condition():
-            return True
-        time.sleep(0.005)
-    return condition()
 
 
 class Sender:
@@ -68,7 +60,7 @@ def link() -> Iterator[tuple[AutopilotLink, Sender]]:
     lnk.start()
     try:
         autopilot.send(autopilot.heartbeat(ARMED))  # the real autopilot: armed
-        assert _wait_for(lambda: lnk.snapshot().armed)
+        assert wait_for(lambda: lnk.snapshot().armed)
         yield lnk, autopilot
     finally:
         lnk.close()
@@ -105,7 +97,7 @@ def test_ack_from_our_autopilot_for_another_target_is_ignored(
     lnk, autopilot = link
     stray = autopilot.mav.command_ack_encode(ARM, mavlink2.MAV_RESULT_ACCEPTED, 0, 0, 7, 191)
     autopilot.send(stray)
-    assert _wait_for(lambda: lnk.counters.by_reason.get("ack_for_other", 0) == 1)
+    assert wait_for(lambda: lnk.counters.by_reason.get("ack_for_other", 0) == 1)
     assert lnk.command_long(ARM, (1.0,), timeout_s=0.2, retries=1) is None
 
 
@@ -121,7 +113,7 @@ def test_spoofed_disarmed_heartbeat_from_another_system_changes_nothing(
             spoofer.send(spoofer.mav.local_position_ned_encode(10**6, 99.0, 99.0, -99.0, 0, 0, 0))
         finally:
             spoofer.close()
-    assert _wait_for(lambda: lnk.counters.foreign_messages >= 6)
+    assert wait_for(lambda: lnk.counters.foreign_messages >= 6)
     after = lnk.snapshot()
     assert after.armed and after.heartbeat_rx_s == before.heartbeat_rx_s
     assert after.position_ned_m is None
@@ -144,10 +136,10 @@ def test_garbage_and_truncated_frames_are_counted_and_the_link_still_works(
         junk.send_raw(bytes(flipped))
     finally:
         junk.close()
-    assert _wait_for(lambda: lnk.counters.bad_data >= 50)
+    assert wait_for(lambda: lnk.counters.bad_data >= 50)
     assert lnk.snapshot().position_ned_m is None
     autopilot.send(autopilot.mav.local_position_ned_encode(5000, -2.5, 0, 0, 0, 0, 0))
-    assert _wait_for(lambda: lnk.snapshot().position_ned_m is not None)
+    assert wait_for(lambda: lnk.snapshot().position_ned_m is not None)
     pos = lnk.snapshot().position_ned_m
     assert pos is not None and pos[0] == pytest.approx(-2.5)
 
@@ -160,7 +152,7 @@ def test_garbage_from_another_port_does_not_divert_the_outgoing_stream(
     try:
         intruder.send_raw(b"\xfd" + bytes(40))
         intruder.send(intruder.heartbeat(0))
-        assert _wait_for(lambda: lnk.counters.foreign_messages >= 1)
+        assert wait_for(lambda: lnk.counters.foreign_messages >= 1)
         lnk.send(lnk.mav.command_long_encode(1, 1, ARM, 0, 1, 0, 0, 0, 0, 0, 0))
         assert select.select([autopilot.sock], [], [], 2.0)[0]  # still to the autopilot
         assert not select.select([intruder.sock], [], [], 0.2)[0]

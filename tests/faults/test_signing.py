@@ -27,6 +27,7 @@ from sitl_stub.autopilot import Autopilot, AutopilotConfig
 from sitl_stub.dynamics import QuadState, Simulator
 from sitl_stub.link import SitlLink
 from sitl_stub.params import VehicleParams
+from tests.support import wait_for
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -47,15 +48,6 @@ def _codec(system: int, component: int, key: bytes | None, unix_s: float | None 
         now = time.time() if unix_s is None else unix_s
         mav.signing.timestamp = int((now - 1420070400) * 100_000)
     return mav
-
-
-def _wait_for(condition: Callable[[], bool], timeout_s: float = 3.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if condition():
-            return True
-        time.sleep(0.005)
-    return condition()
 
 
 def _collect(ep: UdpMavlink, kind: str, timeout_s: float) -> list[Any]:
@@ -247,9 +239,9 @@ def _unsigned_endpoint_cannot_command(
             for _ in range(3):
                 listener.write(arm.pack(codec))
             assert _ack(listener, ARM, 1.0) is None
-            assert _wait_for(lambda: counted(stub) == 3)
+            assert wait_for(lambda: counted(stub) == 3)
             assert not stub.autopilot.armed
-            assert _wait_for(  # visible on the wire
+            assert wait_for(  # visible on the wire
                 lambda: any(m.errors_count3 == 3 for m in _collect(listener, "SYS_STATUS", 0.5))
             )
     finally:

@@ -28,6 +28,7 @@ from mission_service.core.threats import (
     parse_threat,
     sign,
 )
+from mission_service.demo import free_port
 
 EXTENT = (0.0, 490.0, 0.0, 490.0)
 KEY = b"k" * 32
@@ -230,15 +231,9 @@ def test_ten_thousand_fuzzed_payloads_crash_nothing_and_bound_memory() -> None:
 # --- through a real Zenoh bus -------------------------------------------------------------------
 
 
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 @pytest.mark.timeout(60)
 def test_flood_through_zenoh_never_delays_a_valid_report_by_100_ms() -> None:
-    port = _free_port()
+    port = free_port(socket.SOCK_STREAM)
     cfg = ZenohConfig(listen=(f"tcp/127.0.0.1:{port}",), prefix="fuzz")
     book = ThreatBook()
     latencies_s: list[float] = []

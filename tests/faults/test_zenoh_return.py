@@ -18,50 +18,39 @@ import pytest
 import zenoh
 
 from mission_service.adapters.zenoh_bus import zenoh_config
-from mission_service.config import Config
 from mission_service.demo import free_port
-from tests.flight_harness import flight
+from tests.flight_harness import Flight, flight
 
 pytestmark = pytest.mark.slow
 
 
-def _peer_publish(cfg: Config, endpoint: str, threat: dict[str, float | str]) -> zenoh.Session:
-    """A peer listening on ``endpoint`` only (it never dials the service) that puts one report."""
+def _report_until_applied(f: Flight, endpoint: str, threat: dict[str, float | str]) -> None:
+    """A peer listening on ``endpoint`` only (it never dials the service) repeats one report
+    until the service holds the threat, then leaves."""
     session = zenoh.open(zenoh_config("peer", [endpoint], []))
-    session.put(f"{cfg.zenoh.prefix}/threats/{threat['id']}", json.dumps(threat).encode())
-    return session
+    key = f"{f.cfg.zenoh.prefix}/threats/{threat['id']}"
+    try:
+        deadline = time.monotonic() + 20.0
+        while not any(t.id == threat["id"] for t in f.service.book.active()):
+            assert time.monotonic() < deadline, f"threat {threat['id']} never arrived"
+            session.put(key, json.dumps(threat).encode())
+            time.sleep(0.25)
+    finally:
+        session.close()  # type: ignore[no-untyped-call]
 
 
 def test_threats_flow_once_the_peer_is_back_and_after_it_restarts(tmp_path: Path) -> None:
     endpoint = f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
     with flight(tmp_path, zenoh={"connect": [endpoint]}) as f:
         f.wait_until("tracking", lambda: f.progress() > 0.15)
-        # The first peer appears: its (repeated) report reaches the service through the
-        # service's own connect retries.
-        first = {"id": "far", "x": 5.0, "y": 45.0, "radius_m": 2.0}
-        peer = _peer_publish(f.cfg, endpoint, first)
-        try:
-            deadline = time.monotonic() + 20.0
-            while not any(t.id == "far" for t in f.service.book.active()):
-                assert time.monotonic() < deadline, "no threat through the late connect endpoint"
-                peer.put(f"{f.cfg.zenoh.prefix}/threats/far", json.dumps(first).encode())
-                time.sleep(0.25)
-        finally:
-            peer.close()  # type: ignore[no-untyped-call]
+        # The first peer appears: its report reaches the service through the service's own
+        # connect retries; then it leaves.
+        _report_until_applied(f, endpoint, {"id": "far", "x": 5.0, "y": 45.0, "radius_m": 2.0})
         assert f.thread.is_alive()
-        # The peer restarts on the same endpoint; a threat on the path ahead.
+        # The peer restarts on the same endpoint: a threat on the path ahead.
         plan = f.service.plans[-1]["waypoints"]
         tx, ty = plan[int(len(plan) * 0.7)][:2]
-        second = {"id": "ahead", "x": tx, "y": ty, "radius_m": 5.0}
-        peer = _peer_publish(f.cfg, endpoint, second)
-        try:
-            deadline = time.monotonic() + 20.0
-            while not any(t.id == "ahead" for t in f.service.book.active()):
-                assert time.monotonic() < deadline, "no threat after the peer restarted"
-                peer.put(f"{f.cfg.zenoh.prefix}/threats/ahead", json.dumps(second).encode())
-                time.sleep(0.25)
-        finally:
-            peer.close()  # type: ignore[no-untyped-call]
+        _report_until_applied(f, endpoint, {"id": "ahead", "x": tx, "y": ty, "radius_m": 5.0})
         code = f.finish()
     assert code == 0
     s = f.summary()

@@ -25,7 +25,9 @@ from mission_service.adapters.zenoh_bus import (
 )
 from mission_service.config import ZenohConfig
 from mission_service.core.threats import Rejection, Threat, check_removal, parse_threat
+from mission_service.demo import free_port
 from mission_service.errors import InputError
+from tests.support import wait_for
 
 pytestmark = pytest.mark.timeout(90)
 
@@ -34,21 +36,6 @@ PLACEHOLDER_DIR = "/etc/mission-service/zenoh/"
 USERS = {"vehicle": "change-me-vehicle", "operator": "op-secret-1", "observer": "ob-secret-2"}
 EXTENT = (0.0, 100.0, 0.0, 100.0)
 HMAC_HEX = "5e" * 32
-
-
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def _wait_for(predicate: Callable[[], bool], timeout_s: float = 5.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.005)
-    return predicate()
 
 
 def _openssl(*args: str, cwd: Path) -> None:
@@ -94,7 +81,7 @@ def pki(tmp_path_factory: pytest.TempPathFactory) -> Pki:
              "-CAcreateserial", "-out", "server.pem", "-days", "2", "-extfile", "ext",
              cwd=d)  # fmt: skip
     (d / "users.txt").write_text("".join(f"{u}:{p}\n" for u, p in USERS.items()))
-    return Pki(d, _free_port())
+    return Pki(d, free_port(socket.SOCK_STREAM))
 
 
 def _status() -> dict[str, str]:
@@ -125,7 +112,7 @@ def test_authenticated_operator_threat_arrives_over_tls(pki: Pki, secure_bus: Ze
     seen: list[ThreatEvent] = []
     ids = _events(secure_bus, seen)
     assert publish_threat(_publisher(pki, "operator", USERS["operator"]), "t1", 10.0, 20.0, 5.0)
-    assert _wait_for(lambda: "t1" in ids())
+    assert wait_for(lambda: "t1" in ids())
     parsed = parse_threat(
         "t1", seen[-1].payload, received_s=0.0, received_unix_s=time.time(), extent=EXTENT
     )
@@ -138,7 +125,7 @@ def test_wrong_password_cannot_connect(pki: Pki, secure_bus: ZenohBus) -> None:
     wrong = _publisher(pki, "operator", "not-the-password")
     assert not publish_threat(wrong, "t2", 10.0, 20.0, match_timeout_s=1.0)  # never matched
     assert publish_threat(_publisher(pki, "operator", USERS["operator"]), "ok2", 1.0, 1.0)
-    assert _wait_for(lambda: "ok2" in ids())
+    assert wait_for(lambda: "ok2" in ids())
     assert "t2" not in ids()
 
 
@@ -150,7 +137,7 @@ def test_authenticated_user_without_the_right_cannot_publish_threats(
     # the observer authenticates and sees the subscriber, but its PUT is denied on ingress
     assert publish_threat(_publisher(pki, "observer", USERS["observer"]), "t3", 10.0, 20.0)
     assert publish_threat(_publisher(pki, "operator", USERS["operator"]), "ok3", 1.0, 1.0)
-    assert _wait_for(lambda: "ok3" in ids())
+    assert wait_for(lambda: "ok3" in ids())
     time.sleep(0.2)  # a margin for a late sample that must not come
     assert "t3" not in ids()
 
@@ -164,10 +151,10 @@ def test_key_outside_the_allowed_expression_does_not_arrive(pki: Pki, secure_bus
     conf.insert_json5("listen/endpoints", "[]")
     conf.insert_json5("connect/endpoints", json.dumps([f"tls/127.0.0.1:{pki.port}"]))
     with zenoh.open(conf) as session:
-        assert _wait_for(lambda: bool(list(session.info.peers_zid())))
+        assert wait_for(lambda: bool(list(session.info.peers_zid())))
         session.put("fleet/threats/deep/t4", b'{"id": "t4", "x": 1, "y": 1}')  # two chunks
         session.put("fleet/threats/ok4", b'{"id": "ok4", "x": 1, "y": 1}')
-        assert _wait_for(lambda: "ok4" in ids())
+        assert wait_for(lambda: "ok4" in ids())
     time.sleep(0.2)
     assert not any("t4" in i for i in ids())
 
@@ -201,7 +188,7 @@ def test_config_file_forces_multicast_scouting_off(pki: Pki) -> None:
 
 @pytest.fixture
 def hmac_pair() -> Iterator[tuple[ZenohBus, ZenohConfig, dict[str, str]]]:
-    port = _free_port()
+    port = free_port(socket.SOCK_STREAM)
     environ = {"THREAT_KEY": HMAC_HEX}
     cfg = ZenohConfig(listen=(f"tcp/127.0.0.1:{port}",), threat_hmac_key_env="THREAT_KEY")
     with ZenohBus(cfg, "uav1", _status, environ=environ) as bus:
@@ -229,7 +216,7 @@ def test_signed_report_and_removal_verify_unsigned_ones_do_not(
     assert publish_threat(cfg, "s1", 5.0, 6.0, 7.0, environ=environ)
     plain = ZenohConfig(listen=cfg.listen)  # the same bus, no key: unsigned
     assert publish_threat(plain, "u1", 5.0, 6.0, 7.0)
-    assert _wait_for(lambda: {"s1", "u1"} <= set(ids()))
+    assert wait_for(lambda: {"s1", "u1"} <= set(ids()))
     by_id = {e.threat_id: e for e in seen}
     signed = _parse(bus, by_id["s1"])
     assert isinstance(signed, Threat) and (signed.x_m, signed.y_m, signed.radius_m) == (5, 6, 7)
@@ -238,7 +225,7 @@ def test_signed_report_and_removal_verify_unsigned_ones_do_not(
     seen.clear()
     assert remove_threat(cfg, "s1", environ=environ)
     assert remove_threat(plain, "u1")
-    assert _wait_for(lambda: {"s1", "u1"} <= set(ids()))
+    assert wait_for(lambda: {"s1", "u1"} <= set(ids()))
     removals = {e.threat_id: e for e in seen}
     assert all(e.kind == "delete" for e in removals.values())
     key = bus.threat_hmac_key

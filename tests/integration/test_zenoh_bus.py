@@ -7,7 +7,7 @@ import math
 import socket
 import threading
 import time
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -26,28 +26,15 @@ from mission_service.adapters.zenoh_bus import (
 )
 from mission_service.config import ZenohConfig
 from mission_service.core.threats import MAX_PAYLOAD_BYTES, Threat, parse_threat
+from mission_service.demo import free_port
 from mission_service.errors import InputError
+from tests.support import wait_for
 
 pytestmark = pytest.mark.timeout(60)
 
 PREFIX = "itest"
 VEHICLE = "uav7"
 STATUS = {"phase": "track", "replans": 2, "position": [1.0, 2.0, 3.0]}
-
-
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def _wait_for(predicate: Callable[[], bool], timeout_s: float = 5.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.002)
-    return predicate()
 
 
 def _matched_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
@@ -57,7 +44,7 @@ def _matched_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
         status: Any = pub.matching_status  # the stub says bool; it is a MatchingStatus
         return bool(status.matching)
 
-    assert _wait_for(matching), f"no subscriber for {key}"
+    assert wait_for(matching), f"no subscriber for {key}"
     return pub
 
 
@@ -73,13 +60,13 @@ class _Drainer:
             self.seen.extend(self.bus.drain_threat_events())
             return any(e.key == key for e in self.seen)
 
-        assert _wait_for(found, timeout_s), f"nothing on {key}"
+        assert wait_for(found, timeout_s), f"nothing on {key}"
         return [e for e in self.seen if e.key == key][-1]
 
 
 @pytest.fixture
 def cfg() -> ZenohConfig:
-    return ZenohConfig(listen=(f"tcp/127.0.0.1:{_free_port()}",), prefix=PREFIX)
+    return ZenohConfig(listen=(f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}",), prefix=PREFIX)
 
 
 @pytest.fixture
@@ -244,7 +231,7 @@ def _query_status(peer: zenoh.Session) -> list[zenoh.Reply]:
         replies[:] = peer.get(key, timeout=1.0)
         return bool(replies)
 
-    assert _wait_for(answered)
+    assert wait_for(answered)
     return replies
 
 
@@ -279,13 +266,13 @@ def test_liveliness_token_is_visible_and_goes_with_close(
         lambda s: changes.append((str(s.key_expr), s.kind)),
         history=True,
     )
-    assert _wait_for(lambda: (alive_key, zenoh.SampleKind.PUT) in changes)
+    assert wait_for(lambda: (alive_key, zenoh.SampleKind.PUT) in changes)
     tokens = [str(r.ok.key_expr) for r in peer.liveliness().get(f"{PREFIX}/**") if r.ok]
     assert tokens == [alive_key]
     bus.close()
     bus.close()  # idempotent
     assert not bus.started
-    assert _wait_for(lambda: (alive_key, zenoh.SampleKind.DELETE) in changes)
+    assert wait_for(lambda: (alive_key, zenoh.SampleKind.DELETE) in changes)
 
 
 def test_state_plan_and_events_are_published_as_json(bus: ZenohBus, peer: zenoh.Session) -> None:
@@ -307,7 +294,7 @@ def test_state_plan_and_events_are_published_as_json(bus: ZenohBus, peer: zenoh.
         bus.publish_event(event)
         return len(got) == 3
 
-    assert _wait_for(publish_all)
+    assert wait_for(publish_all)
     assert got["state"] == {"t": 1.5, "position": [1.0, 2.0, 3.5], "solve_us": 420}
     assert got["plan"] == plan
     assert got["events"] == {"event": "replan", "latency_ms": None}  # NaN is not JSON
@@ -403,7 +390,7 @@ def test_publish_and_remove_threat_end_to_end(cfg: ZenohConfig, bus: ZenohBus) -
 
 
 def test_publish_threat_without_a_service_reports_no_match() -> None:
-    cfg = ZenohConfig(listen=(f"tcp/127.0.0.1:{_free_port()}",), prefix=PREFIX)
+    cfg = ZenohConfig(listen=(f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}",), prefix=PREFIX)
     t0 = time.monotonic()
     assert publish_threat(cfg, "lonely", 1.0, 1.0, match_timeout_s=0.3) is False
     assert 0.3 <= time.monotonic() - t0 < 5.0
