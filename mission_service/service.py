@@ -87,6 +87,9 @@ MODE_CHANGE_GRACE_S = 1.5
 LEAD_MARGIN_S = 0.005
 """A replan's switch time is now + lead: the worker's last plan + build time + this. An answer
 that comes later is blended in (``core.profiles.blend_onto``) instead of planned again."""
+REBASE_FLOOR_MARGIN_M = 0.1
+"""After a link loss the vehicle climbs back to the floor plus this (and the floor is taken this
+much wider than the tracking bound)."""
 LATE_TICKS = 2
 """A late answer is joined this many control periods ahead, so the loop swaps on time."""
 SUPERVISOR_TICK_S = 0.02
@@ -330,9 +333,20 @@ class ControlLoop:
             )
         elif phase in (Phase.TRACK, Phase.HOLD):
             # Stop, and climb back to the clearance the failsafe may have lost meanwhile.
-            stop = braking_point(p, v, 0.5 * self.setup.route.limits.acc_xy_max_m_s2)
-            floor = float(self.setup.terrain.height_at(stop[0], stop[1]))
-            stop[2] = max(float(stop[2]), floor + self.setup.cfg.mission.clearance_m)
+            lim = self.setup.route.limits
+            stop = braking_point(p, v, 0.5 * lim.acc_xy_max_m_s2)
+            # Climb to the MPC's own floor there (terrain max-filtered over the tracking bound,
+            # plus clearance), not to the point terrain: from below that floor, the next
+            # reference's heavily weighted floor slack would kick the vehicle upward.
+            floor = float(
+                self.setup.terrain.max_height_within(
+                    stop[0], stop[1], lim.tracking_bound_m + REBASE_FLOOR_MARGIN_M
+                )
+            )
+            stop[2] = max(
+                float(stop[2]),
+                floor + self.setup.cfg.mission.clearance_m + REBASE_FLOOR_MARGIN_M,
+            )
             self.reference = self.gentle_to_rest(t, p, stop, 1.0, v)
             if phase is Phase.TRACK:
                 self.mission = set_blocked(self.mission, True, t)

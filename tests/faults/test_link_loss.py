@@ -62,8 +62,12 @@ def test_short_gap_is_bridged_and_long_gap_resumes_from_here(tmp_path: Path) -> 
     assert code == 0
     rows = f.rows()
     # Short gap: rows keep coming at the loop rate through it (flown on the prediction).
+    # (The bridging itself is asserted above: ``bridged`` grew and no link_lost. This VM pauses
+    # whole processes for up to ~170 ms - a bare C nanosleep loop shows it - so a row gap is only
+    # a stop of the stream when it is longer than that; and most of the 40 ticks are there.)
     around = [r.t for r in rows if t_gap - 0.2 <= r.t <= t_gap + 0.6]
-    assert max(b - a for a, b in itertools.pairwise(around)) < 0.1
+    assert max(b - a for a, b in itertools.pairwise(around)) < 0.25
+    assert len(around) >= 0.6 * 0.8 * f.cfg.mpc.rate_hz
     # Long gap: streaming stopped within link_loss_s (+ one supervisor period) of the cut ...
     assert lost["t"] - t_cut <= 0.5 + 0.15
     after_cut = [r.t for r in rows if r.t > t_cut]
