@@ -259,8 +259,12 @@ class ControlLoop:
             else:
                 self.pending = switch
 
-    def brake_now(self, blocked: bool) -> ReferenceSource | None:
-        """Replace the reference by a stop from its current state; returns the brake."""
+    def brake_now(self) -> ReferenceSource | None:
+        """Replace the reference by a stop from its current state; returns the brake.
+
+        The track is marked blocked until a new plan is switched in: the brake's end is where
+        the vehicle waits for that plan, never the goal (without the mark, a slow replan let the
+        phase machine take the stop for arrival, hold there and land short of the goal)."""
         with self._lock:
             if self.reference is None or self.mission.phase is not Phase.TRACK:
                 return None
@@ -269,7 +273,7 @@ class ControlLoop:
             brake = self._brake(t, p, v, a)
             self.reference = brake
             self.pending = None
-            self.mission = set_blocked(self.mission, blocked, t)
+            self.mission = set_blocked(self.mission, True, t)
             return brake
 
     def _brake(self, t: float, p: FloatArray, v: FloatArray, a: FloatArray) -> ReferenceSource:
@@ -569,9 +573,11 @@ class MissionService:
         clock: Callable[[], float] = time.monotonic,
         progress: Callable[[str], None] | None = None,
         controller_factory: Callable[[MissionSetup], FlightController] | None = None,
+        worker_factory: Callable[..., PlannerWorker] = PlannerWorker,
     ) -> None:
         self.setup = setup
         self.controller_factory = controller_factory or MissionSetup.controller
+        self.worker_factory = worker_factory
         self.cfg = setup.cfg
         self.out_dir = out_dir
         self.stay = stay
@@ -852,7 +858,7 @@ class MissionService:
         pts = np.array([ref.sample(float(s))[0][:2] for s in ts])
         for z in zones:
             if float(np.min(np.hypot(pts[:, 0] - z.x_m, pts[:, 1] - z.y_m))) < z.radius_m:
-                loop.brake_now(blocked=False)
+                loop.brake_now()
                 self._event("braking", zone=[z.x_m, z.y_m, z.radius_m])
                 return
 
@@ -865,7 +871,7 @@ class MissionService:
             self._answered_version = req.version
             if res.error is not None or res.trajectory is None or res.path is None:
                 self.counters.no_path += 1
-                loop.brake_now(blocked=True)
+                loop.brake_now()
                 self._event("no_path", reason=res.error or "", threat=req.threat_id)
                 continue
             reference: ReferenceSource = res.trajectory
@@ -985,7 +991,7 @@ class MissionService:
         warmup = PlanRequest(
             0, "warmup", None, (float(p0[0]), float(p0[1])), m.goal, (), 1.0, (p0, v0, a0), 0.0
         )
-        self.worker = PlannerWorker(self.setup.terrain, self.setup.route, warmup=warmup)
+        self.worker = self.worker_factory(self.setup.terrain, self.setup.route, warmup=warmup)
         link = self._start_link()
         controller = self.controller_factory(self.setup)
         loop = ControlLoop(self.setup, link, controller, self.clock, self.t_origin_s)

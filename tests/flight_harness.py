@@ -28,6 +28,7 @@ from mission_service.core.metrics import LogRow
 from mission_service.core.terrain import Terrain
 from mission_service.demo import demo_config, free_port, stop_process, stub_command
 from mission_service.mission_setup import MissionSetup, load_mission
+from mission_service.planner_worker import PlannerWorker
 from mission_service.service import MissionService
 from sitl_stub.relay import UdpRelay
 
@@ -126,6 +127,7 @@ def flight(
     stub_args: tuple[str, ...] = (),
     stub_module: str = "sitl_stub",
     controller_factory: Callable[[MissionSetup], FlightController] | None = None,
+    worker_factory: Callable[..., PlannerWorker] = PlannerWorker,
     before_service: Callable[[Config, UdpRelay | None], None] | None = None,
 ) -> Iterator[Flight]:
     """A flight of the demo mission (see the module docstring); with ``relay_seed`` through a
@@ -135,7 +137,9 @@ def flight(
         mav_port, free_port(socket.SOCK_STREAM), mission=mission, mavlink=mavlink, zenoh=zenoh
     )
     setup = load_mission(cfg)
-    service = MissionService(setup, tmp_path, controller_factory=controller_factory)
+    service = MissionService(
+        setup, tmp_path, controller_factory=controller_factory, worker_factory=worker_factory
+    )
     config_file = tmp_path / "threat-cli.toml"
     write_threat_cli_config(config_file, cfg)
     relay = None if relay_seed is None else UdpRelay(cfg_port(cfg), seed=relay_seed).start()

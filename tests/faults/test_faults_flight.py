@@ -14,6 +14,7 @@ import pytest
 
 from mission_service.core.controller import ControlCommand, FlightController
 from mission_service.mission_setup import MissionSetup
+from mission_service.planner_worker import PlannerWorker, PlanResult
 from sitl_stub.relay import Impairment
 from tests.faults.conftest import PX4_POSCTL, GroundStation
 from tests.flight_harness import flight
@@ -126,3 +127,40 @@ def test_failing_and_overrunning_mpc_falls_back_and_mission_completes(tmp_path: 
     # The loop never died: it ticked on to the landing, long after the injected faults.
     assert made[0].calls > 1300
     assert _max_error_m(f) <= 0.5
+
+
+class SlowWorker(PlannerWorker):
+    """The real planner worker, its answers held back ``DELAY_S`` in the parent: a search as
+    slow as a 1024 x 1024 one under load."""
+
+    DELAY_S = 4.0
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self._held: list[tuple[float, PlanResult]] = []
+
+    def poll(self) -> list[PlanResult]:
+        now = time.monotonic()
+        self._held += [(now + self.DELAY_S, r) for r in super().poll()]
+        ready = [r for due, r in self._held if due <= now]
+        self._held = [(due, r) for due, r in self._held if due > now]
+        return ready
+
+
+def test_a_slow_replan_after_braking_waits_instead_of_landing_short(tmp_path: Path) -> None:
+    """A threat just ahead makes the vehicle brake; the new plan takes longer than the brake
+    and the hold together. It must wait (blocked) for it, then fly on to the goal."""
+    with flight(tmp_path, mission=SHORT, worker_factory=SlowWorker) as f:
+        f.wait_until("tracking", lambda: f.progress() > 0.3)
+        loop = f.service.loop
+        assert loop is not None and loop.reference is not None
+        ahead = loop.reference.sample(f.service.now() + 1.5)[0]
+        f.threat_cli("add", "near", str(ahead[0]), str(ahead[1]), "--radius-m", "2")
+        f.wait_until("braking", lambda: bool(f.events("braking")), 10.0)
+        code = f.finish()
+    assert code == 0
+    s = f.summary()
+    assert s["reached_goal"] is True
+    gx, gy = f.cfg.mission.goal
+    landing = [r for r in f.rows() if r.phase == "land"]
+    assert landing and all(math.hypot(r.x - gx, r.y - gy) < 0.5 for r in landing)
