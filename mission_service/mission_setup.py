@@ -6,6 +6,7 @@ Shared by ``simulate`` and ``run`` so that both fly the same mission with the sa
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -34,7 +35,7 @@ class MissionSetup:
     flatness: FlatnessParams
     route: RouteSettings
 
-    @property
+    @cached_property
     def home_world_m(self) -> FloatArray:
         """The autopilot's local origin in the world: ``[mission] home`` on the terrain."""
         hx, hy = self.cfg.mission.home_xy
