@@ -85,6 +85,8 @@ LAND_BELOW_GROUND_M = 0.3
 BRAKE_LOOKAHEAD_S = 2.0
 MODE_CHANGE_GRACE_S = 1.5
 LEAD_MARGIN_S = 0.005
+LEAD_WINDOW = 8
+"""How many recent plan + build times the lead's median is taken over."""
 """A replan's switch time is now + lead: the worker's last plan + build time + this. An answer
 that comes later is blended in (``core.profiles.blend_onto``) instead of planned again."""
 REBASE_FLOOR_MARGIN_M = 0.1
@@ -596,6 +598,7 @@ class MissionService:
         self._requests: dict[int, PlanRequest] = {}
         self._reported_switches = 0
         self._lead_s = 0.05
+        self._recent_work_s: deque[float] = deque(maxlen=LEAD_WINDOW)
         self._statustexts: deque[tuple[float, int, str]] = deque(maxlen=50)
         self._engaged_at = math.inf
         self._link_down: tuple[float, float] | None = None
@@ -913,7 +916,11 @@ class MissionService:
             )
 
     def _update_lead(self, work_s: float) -> None:
-        self._lead_s = work_s + LEAD_MARGIN_S
+        """Lead = the median of the worker's recent plan + build times + a margin: a late
+        answer only costs ``LATE_TICKS`` (it is blended in), so the median, not the worst case,
+        is the right bet; one slow search does not delay the next fast one."""
+        self._recent_work_s.append(work_s)
+        self._lead_s = float(np.median(self._recent_work_s)) + LEAD_MARGIN_S
 
     def _record_plan(
         self,
