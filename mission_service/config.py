@@ -18,6 +18,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from mission_service.errors import InputError
+from mission_service.text_files import read_text
 from mission_service.types import GRAVITY_M_S2
 
 ENV_PREFIX = "MISSION_"
@@ -212,12 +213,7 @@ def config_from_mapping(
 
 def load_config(path: Path, environ: Mapping[str, str] | None = None) -> Config:
     """Read, override from the environment (default ``os.environ``) and validate a TOML file."""
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as err:
-        raise InputError(f"{path}: cannot read config: {err.strerror}") from None
-    except UnicodeDecodeError:
-        raise InputError(f"{path}: not a config file (not UTF-8 text)") from None
+    text = read_text(path, "config")
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:

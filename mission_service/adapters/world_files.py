@@ -14,6 +14,7 @@ from typing import Any
 
 from mission_service.core.obstacles import World
 from mission_service.errors import InputError
+from mission_service.text_files import read_text
 from mission_service.types import Block
 
 
@@ -38,12 +39,7 @@ def _block(path: Path, where: str, entry: Any) -> Block:
 
 def load_world(path: Path) -> World:
     """Read a rotorpy world JSON file into a :class:`World`."""
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as err:
-        raise InputError(f"{path}: cannot read world file: {err.strerror}") from None
-    except UnicodeDecodeError:
-        raise InputError(f"{path}: world file is not UTF-8 text") from None
+    text = read_text(path, "world file")
     try:
         data = json.loads(text)
     except json.JSONDecodeError as err:
