@@ -308,23 +308,26 @@ class GridPlanner:
         no_fly: Sequence[NoFlyZone] = (),
         clearance_m: float = 2.0,
         start_snap: Literal["exact", "nearest_valid"] = "exact",
+        goal_snap: Literal["exact", "nearest_valid"] = "exact",
     ) -> PlannedPath:
         """The exact minimum-cost path (sum of eq. 6.3) between the snapped start and goal.
 
-        The goal snaps to the nearest cell centre and raises :class:`NoPathError` if that node is
-        removed (:class:`InputError` outside the terrain): a goal under a threat is unreachable,
-        never moved. The start does the same with ``start_snap="exact"`` (the ``plan`` command);
-        ``"nearest_valid"`` (a replan from wherever the vehicle is) snaps it to the nearest node
-        that is not removed. Waypoint z = terrain height + ``clearance_m``.
+        With ``"exact"`` snapping (the default; the ``plan`` command) a point snaps to the nearest
+        cell centre and raises :class:`NoPathError` if that node is removed
+        (:class:`InputError` outside the terrain): a goal under a threat is unreachable, never
+        moved. ``"nearest_valid"`` snaps to the nearest node that is not removed: the start of a
+        replan from wherever the vehicle is, or the goal of an escape from a zone that covers
+        the vehicle. Waypoint z = terrain height + ``clearance_m``.
         """
-        if start_snap not in ("exact", "nearest_valid"):
-            raise InputError(f"start_snap must be 'exact' or 'nearest_valid', got {start_snap!r}")
+        for name, snap in (("start_snap", start_snap), ("goal_snap", goal_snap)):
+            if snap not in ("exact", "nearest_valid"):
+                raise InputError(f"{name} must be 'exact' or 'nearest_valid', got {snap!r}")
         if not math.isfinite(clearance_m):
             raise InputError(f"clearance_m must be finite, got {clearance_m}")
         nx = self._terrain.nx
         removed = self.node_removed_mask(no_fly)
         six, siy = self._snap("start", start_xy, removed, no_fly, start_snap)
-        gix, giy = self._snap("goal", goal_xy, removed, no_fly, "exact")
+        gix, giy = self._snap("goal", goal_xy, removed, no_fly, goal_snap)
         s, goal = siy * nx + six, giy * nx + gix
         bound = self._line_bound(s, goal, removed)
         limit = bound * (1.0 + _LIMIT_SLACK) + _LIMIT_SLACK if math.isfinite(bound) else np.inf

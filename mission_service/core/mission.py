@@ -1,9 +1,11 @@
 """The mission's flight phases as a pure state machine: ``advance(state, inputs) -> state``.
 
 takeoff -> track -> hold (at the goal, ``hold_s``) -> land -> done. A track that no path can
-continue (every route blocked by threats) holds in place with ``blocked`` set and goes back to
-track once a new plan arrives; it never lands because of a block. The daemon adds the link and
-mode supervision around it; ``simulate`` starts in ``track``.
+continue (every route blocked by threats, or a brake waiting for its replan) holds in place with
+``blocked`` set and goes back to track once a new plan arrives; it never lands because of a block.
+``pause`` is a hover that only a command (or, after an escape from a zone, a clear path) ends: an
+operator's hold, or the wait outside a zone that covered the vehicle. The flight director
+(:mod:`mission_service.core.flight_director`) drives it and adds the vehicle supervision around it.
 """
 
 from __future__ import annotations
@@ -22,11 +24,12 @@ LANDED_SPEED_M_S = 0.2
 
 
 class Phase(StrEnum):
-    """The log's phases plus the two terminal ones."""
+    """The flight's phases; the log shows them through :attr:`MissionState.log_phase`."""
 
     TAKEOFF = "takeoff"
     TRACK = "track"
     HOLD = "hold"
+    PAUSE = "pause"
     LAND = "land"
     DONE = "done"
 
@@ -41,15 +44,20 @@ class MissionState:
 
     @property
     def log_phase(self) -> str:
-        """The flight log's phase column (a blocked track holds)."""
-        if self.phase is Phase.TRACK and self.blocked:
+        """The flight log's phase column: takeoff, track, hold or land (a blocked track and a
+        pause hold; done is the end of the landing)."""
+        if self.phase is Phase.PAUSE or (self.phase is Phase.TRACK and self.blocked):
             return Phase.HOLD.value
         return Phase.LAND.value if self.phase is Phase.DONE else self.phase.value
 
 
 @dataclass(frozen=True, eq=False)
 class MissionInputs:
-    """What the phase logic looks at on one step (world ENU)."""
+    """What the phase logic looks at on one step (world ENU).
+
+    ``landed``: the autopilot's own verdict (EXTENDED_SYS_STATE ON_GROUND), or None where it does
+    not say; then the terrain model decides (:func:`is_landed`).
+    """
 
     t_s: float
     position_m: FloatArray
@@ -58,6 +66,7 @@ class MissionInputs:
     reference_end_s: float
     reference_end_m: FloatArray
     hold_s: float
+    landed: bool | None = None
 
 
 def advance(state: MissionState, inputs: MissionInputs) -> MissionState:
@@ -79,7 +88,10 @@ def advance(state: MissionState, inputs: MissionInputs) -> MissionState:
 
 
 def is_landed(inputs: MissionInputs) -> bool:
-    """On the ground: within ``LANDED_HEIGHT_M`` of the terrain and nearly still."""
+    """On the ground: the autopilot says so; where it does not say, within ``LANDED_HEIGHT_M``
+    of the terrain model and nearly still."""
+    if inputs.landed is not None:
+        return inputs.landed
     height = float(inputs.position_m[2]) - inputs.ground_z_m
     speed = float(np.linalg.norm(inputs.velocity_m_s))
     return height <= LANDED_HEIGHT_M and speed <= LANDED_SPEED_M_S

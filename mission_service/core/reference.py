@@ -317,8 +317,9 @@ class Trajectory:
         """``(p, v, a, j)``, each ``(M, 3)``, at the times ``t_s`` (vectorised)."""
         t = np.atleast_1d(np.asarray(t_s, dtype=np.float64)) - self.t0_s
         tau = np.clip(t, 0.0, self.duration_s)
-        p, v, a, j = _spline_eval(self.spline, tau)
-        after = t >= self.duration_s
+        spline_end = float(self.spline.t[-1])  # a blend may outlast the path: never extrapolate
+        p, v, a, j = _spline_eval(self.spline, np.minimum(tau, spline_end))
+        after = (t >= self.duration_s) | (tau >= spline_end)
         v[after] = 0.0
         a[after] = 0.0
         j[after] = 0.0

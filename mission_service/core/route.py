@@ -40,15 +40,17 @@ class RoutePlanner:
         no_fly: Sequence[NoFlyZone] = (),
         *,
         from_vehicle: bool = False,
+        goal_to_nearest_valid: bool = False,
     ) -> PlannedPath:
-        """The minimum-cost path; ``from_vehicle`` snaps the start (never the goal) to the nearest
-        valid node."""
+        """The minimum-cost path; ``from_vehicle`` snaps the start to the nearest valid node,
+        ``goal_to_nearest_valid`` the goal (an escape from a zone over the vehicle)."""
         return self._grid.plan(
             start_xy,
             goal_xy,
             no_fly=no_fly,
             clearance_m=self.settings.clearance_m,
             start_snap="nearest_valid" if from_vehicle else "exact",
+            goal_snap="nearest_valid" if goal_to_nearest_valid else "exact",
         )
 
     def trajectory(
@@ -58,13 +60,15 @@ class RoutePlanner:
         *,
         initial: tuple[FloatArray, FloatArray, FloatArray] | None = None,
         t0_s: float = 0.0,
+        limits: ReferenceLimits | None = None,
     ) -> Trajectory:
-        """The feasible reference along ``path``, starting from ``initial`` (p, v, a) if given."""
+        """The feasible reference along ``path``, starting from ``initial`` (p, v, a) if given;
+        ``limits`` replaces the settings' (a mission flown at another speed)."""
         return build_trajectory(
             path,
             self.terrain,
             self.settings.clearance_m,
-            self.settings.limits,
+            self.settings.limits if limits is None else limits,
             no_fly=no_fly,
             blocks=self.settings.blocks,
             initial=initial,
