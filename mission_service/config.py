@@ -42,7 +42,8 @@ class MissionConfig(_Section):
     terrain: Path | None = None
     obstacles: Path | None = None
     start: tuple[float, float] = (5.0, 5.0)
-    goal: tuple[float, float] = (45.0, 45.0)
+    goal: tuple[float, float] | None = (45.0, 45.0)
+    """Flown at start-up (mission id ``startup``); None: the service waits for commands."""
     home: tuple[float, float] | None = None
     """World (x, y) of the autopilot's local origin; default: the start."""
     alpha: float = Field(default=2.0, ge=0.0)
@@ -53,6 +54,9 @@ class MissionConfig(_Section):
     """Fixed yaw (ENU, degrees from east, counter-clockwise); default keeps the take-off heading."""
     hold_s: float = Field(default=2.0, ge=0.0)
     """How long to hover at the goal before landing."""
+    plan_timeout_s: float = Field(default=2.0, gt=0.0, le=600.0)
+    """A plan request unanswered this long (or five recent plan times, if longer) holds the
+    vehicle and restarts the planner worker."""
 
     @property
     def home_xy(self) -> tuple[float, float]:
@@ -206,7 +210,7 @@ def config_from_mapping(
     except ValidationError as err:
         raise InputError(_format_error(err, source)) from None
     for name, value in (("mission.start", cfg.mission.start), ("mission.goal", cfg.mission.goal)):
-        if not all(math.isfinite(v) for v in value):
+        if value is not None and not all(math.isfinite(v) for v in value):
             raise InputError(f"{source}: {name}: must be finite")
     return cfg
 

@@ -189,22 +189,21 @@ class Progress:
             print(f"{prefix}[demo {time.strftime('%H:%M:%S')}] {text}", flush=True)
 
     def status_line(self) -> str | None:
-        loop = self.service.loop
-        if loop is None or loop.last_position_m is None:
+        last = self.service.last
+        if last is None:
             return None
-        p = loop.last_position_m
-        (gx, gy) = self.service.cfg.mission.goal
+        s = last.status
+        if s.position_m is None:
+            return None
+        x, y, z = s.position_m
+        goal = f"to goal {s.remaining_m:5.1f} m" if s.goal_xy is not None else "no goal"
         err = ""
-        try:
-            r = loop.rows[-1]  # the supervisor drains this deque concurrently
-        except IndexError:
-            pass
-        else:
-            err = f"  err {math.dist((r.x, r.y, r.z), (r.ref_x, r.ref_y, r.ref_z)):.2f} m"
+        if last.record is not None:
+            ref = last.record.command.reference_m
+            err = f"  err {math.dist((x, y, z), tuple(float(c) for c in ref)):.2f} m"
         return (
-            f"phase {loop.mission.log_phase:<7} t {loop.now():6.1f} s  "
-            f"pos ({p[0]:5.1f}, {p[1]:5.1f}, {p[2]:5.1f})  to goal "
-            f"{math.hypot(gx - p[0], gy - p[1]):5.1f} m  plan v{loop.plan_version}{err}"
+            f"{s.state:<7} t {self.service.now():6.1f} s  pos ({x:5.1f}, {y:5.1f}, {z:5.1f})  "
+            f"{goal}  plan v{s.plan_version}{err}"
         )
 
     def _run(self) -> None:

@@ -15,6 +15,8 @@ from mission_service.adapters.world_files import load_world
 from mission_service.config import Config
 from mission_service.core.controller import FlightController
 from mission_service.core.flatness import FlatnessParams
+from mission_service.core.flight_director import DirectorParams, FlightDirector
+from mission_service.core.link_health import Plausibility, StateThresholds
 from mission_service.core.metrics import Limits
 from mission_service.core.mpc import MpcParams
 from mission_service.core.reference import ReferenceLimits
@@ -22,6 +24,9 @@ from mission_service.core.route import RouteSettings
 from mission_service.core.terrain import Terrain
 from mission_service.errors import InputError
 from mission_service.types import Block, FloatArray
+
+BRIDGE_AFTER_S = 0.1
+"""Telemetry older than this (5 missed 50 Hz samples) is replaced by its prediction."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -52,6 +57,45 @@ class MissionSetup:
             clearance_m=self.cfg.mission.clearance_m,
         )
 
+    def director_params(self) -> DirectorParams:
+        """The flight director's parameters from the config (``[mission]``, ``[mpc]``,
+        ``[mavlink]``)."""
+        cfg = self.cfg
+        m, mav = cfg.mission, cfg.mavlink
+        mpc = self.mpc
+        cells = max(self.terrain.dx_m, self.terrain.dy_m)
+        return DirectorParams(
+            period_s=mpc.period_s,
+            hold_s=m.hold_s,
+            clearance_m=m.clearance_m,
+            limits=self.route.limits,
+            default_alpha=m.alpha,
+            flatness=self.flatness,
+            acc_xy_max_m_s2=mpc.acc_xy_max_m_s2,
+            acc_z_min_m_s2=mpc.acc_z_min_m_s2,
+            acc_z_max_m_s2=mpc.acc_z_max_m_s2,
+            fallback_brake_time_s=mpc.fallback_brake_time_s,
+            thresholds=StateThresholds(
+                bridge_after_s=min(BRIDGE_AFTER_S, mav.state_timeout_s),
+                state_timeout_s=mav.state_timeout_s,
+                link_loss_s=max(mav.link_loss_s, mav.state_timeout_s),
+            ),
+            plausibility=Plausibility(acc_max_m_s2=2.0 * mpc.acc_max_m_s2),
+            resume_after_link_loss=mav.resume_after_link_loss,
+            connect_timeout_s=mav.connect_timeout_s,
+            plan_timeout_s=m.plan_timeout_s,
+            influence_m=self.route.limits.tracking_bound_m + 2.0 * cells,
+            flavour=mav.autopilot,
+        )
+
+    def director(self, controller: FlightController | None = None) -> FlightDirector:
+        """A fresh flight director (with a fresh controller unless one is given)."""
+        return FlightDirector(
+            self.director_params(),
+            self.terrain,
+            self.controller() if controller is None else controller,
+        )
+
     def controller(self) -> FlightController:
         """A fresh controller (MPC set up once, here)."""
         yaw = self.cfg.mission.yaw_deg
@@ -69,7 +113,11 @@ def load_mission(cfg: Config) -> MissionSetup:
     terrain = load_terrain(terrain_path)
     blocks = load_world(cfg.mission.obstacles).blocks if cfg.mission.obstacles else ()
     m = cfg.mission
-    for name, (x, y) in (("start", m.start), ("goal", m.goal), ("home", m.home_xy)):
+    points = [("start", m.start), ("goal", m.goal), ("home", m.home_xy)]
+    for name, xy in points:
+        if xy is None:
+            continue
+        x, y = xy
         if not bool(terrain.contains(x, y)):
             xmin, xmax, ymin, ymax = terrain.extent_m
             raise InputError(

@@ -397,6 +397,22 @@ class Autopilot:
         self._enter(mode)
         return int(mavlink.MAV_RESULT_ACCEPTED)
 
+    def command_long(self, t_s: float, command: int, params: tuple[float, ...]) -> int | None:
+        """A COMMAND_LONG the autopilot itself obeys (arm, mode, land); its MAV_RESULT, or None
+        for a command that is not the autopilot's (the link answers those)."""
+        p = tuple(params) + (0.0,) * (7 - len(params))
+        if command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
+            return self.arm(t_s, p[0] >= 0.5, round(p[1]) == FORCE_MAGIC)
+        if command == mavlink.MAV_CMD_DO_SET_MODE:
+            if self.config.flavour is Flavour.PX4:
+                custom = px4_custom_mode(int(p[1]) & 0xFF, int(p[2]) & 0xFF)
+            else:
+                custom = int(p[1])
+            return self.set_mode(t_s, int(p[0]), custom)
+        if command == mavlink.MAV_CMD_NAV_LAND:
+            return self.land()
+        return None
+
     def land(self) -> int:
         """MAV_CMD_NAV_LAND: switch to the land mode (land in place)."""
         self._enter(_mode_with(self.config.flavour, Behaviour.LAND))

@@ -49,7 +49,6 @@ from sitl_stub.autopilot import (
     Control,
     Flavour,
     StreamSchedule,
-    px4_custom_mode,
 )
 from sitl_stub.dynamics import Simulator
 
@@ -371,19 +370,11 @@ class SitlLink:
                 self._send(self._param_value(name))
 
     def _command(self, msg: Any) -> int:
-        ap = self.autopilot
-        t = self.sim.t_s
         cmd = msg.command
-        if cmd == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
-            return ap.arm(t, msg.param1 >= 0.5, round(msg.param2) == 21196)
-        if cmd == mavlink.MAV_CMD_DO_SET_MODE:
-            if ap.config.flavour is Flavour.PX4:
-                custom = px4_custom_mode(int(msg.param2) & 0xFF, int(msg.param3) & 0xFF)
-            else:
-                custom = int(msg.param2)
-            return ap.set_mode(t, int(msg.param1), custom)
-        if cmd == mavlink.MAV_CMD_NAV_LAND:
-            return ap.land()
+        params = (msg.param1, msg.param2, msg.param3, msg.param4)
+        result = self.autopilot.command_long(self.sim.t_s, cmd, params)
+        if result is not None:
+            return result
         if cmd == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
             ok = self.schedule.set_interval(int(msg.param1), float(msg.param2))
             return int(mavlink.MAV_RESULT_ACCEPTED if ok else mavlink.MAV_RESULT_DENIED)

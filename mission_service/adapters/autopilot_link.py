@@ -40,6 +40,8 @@ class Telemetry:
     custom_mode: int = 0
     system_status: int = 0
     autopilot_type: int = 0
+    landed_state: int = 0
+    """EXTENDED_SYS_STATE ``landed_state`` (0: undefined, or never sent)."""
     any_rx_s: float = float("-inf")
     reboots: int = 0
 
@@ -309,4 +311,6 @@ def apply_message(t: Telemetry, msg: Any, now_s: float) -> tuple[Telemetry, bool
     if name == "ATTITUDE_QUATERNION":
         q = np.array([msg.q1, msg.q2, msg.q3, msg.q4], dtype=np.float64)
         return replace(t, attitude_q_ned_frd=q, attitude_rx_s=now_s), False
+    if name == "EXTENDED_SYS_STATE":
+        return replace(t, landed_state=int(msg.landed_state)), False
     return t, False
