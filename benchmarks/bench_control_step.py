@@ -42,7 +42,7 @@ from mission_service.core.mpc import MpcInput
 from mission_service.core.reference import Trajectory
 from mission_service.core.route import RoutePlanner
 from mission_service.mission_setup import MissionSetup, load_mission
-from mission_service.simulate import _IdealVehicle
+from mission_service.simulate import IdealVehicle
 from mission_service.types import FloatArray, ReferenceWindow
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "default.toml"
@@ -69,7 +69,7 @@ def fly_pass(setup: MissionSetup, trajectory: Trajectory, max_steps: int) -> lis
     """One closed-loop pass over the reference on the ideal model (fresh controller)."""
     controller = setup.controller()
     period = setup.mpc.period_s
-    vehicle = _IdealVehicle(trajectory.sample(trajectory.t0_s)[0], period)
+    vehicle = IdealVehicle(trajectory.sample(trajectory.t0_s)[0], period)
     t = trajectory.t0_s
     samples: list[StepSample] = []
     while t <= trajectory.t_end_s + setup.cfg.mission.hold_s and len(samples) < max_steps:
@@ -91,7 +91,7 @@ def fly_pass(setup: MissionSetup, trajectory: Trajectory, max_steps: int) -> lis
                 cmd.mpc.fallback,
             )
         )
-        vehicle.apply(cmd, period)
+        vehicle.apply(cmd.jerk_m_s3)
         t += period
     return samples
 
@@ -136,7 +136,9 @@ def main(argv: list[str] | None = None) -> int:
 
     setup = load_mission(load_config(args.config))
     route = RoutePlanner(setup.terrain, setup.route)
-    trajectory = route.trajectory(route.plan(setup.cfg.mission.start, setup.cfg.mission.goal))
+    goal = setup.cfg.mission.goal
+    assert goal is not None, "the benchmark needs a configured goal"
+    trajectory = route.trajectory(route.plan(setup.cfg.mission.start, goal))
     parts_controller = setup.controller()
 
     timed: list[StepSample] = []

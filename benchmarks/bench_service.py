@@ -54,7 +54,6 @@ from mission_service.adapters.flight_log import read_flight_log
 from mission_service.adapters.zenoh_bus import zenoh_config
 from mission_service.config import Config, config_from_mapping
 from mission_service.core.grid_planner import GridPlanner
-from mission_service.core.mission import Phase
 from mission_service.core.terrain_gen import fractal_terrain
 from mission_service.demo import demo_config, free_port, start_stub, stop_process
 from mission_service.mission_setup import load_mission
@@ -180,13 +179,12 @@ class ThreatDriver:
         self._session.close()  # type: ignore[no-untyped-call]
 
     def _tracking(self) -> bool:
-        loop = self.service.loop
+        last = self.service.last
         return (
-            loop is not None
-            and loop.flying
-            and loop.mission.phase is Phase.TRACK
-            and not loop.mission.blocked
-            and loop.last_position_m is not None
+            last is not None
+            and last.status.state == "track"
+            and not last.status.blocked
+            and last.status.position_m is not None
             and bool(self.service.plans)
         )
 
@@ -224,10 +222,12 @@ class ThreatDriver:
         self._put(p.rng.uniform(*p.ahead_m), p.rng.uniform(*p.radius_m), ttl)
 
     def _put(self, ahead_m: float, radius_m: float, ttl_s: float | None) -> None:
-        loop = self.service.loop
-        assert loop is not None and loop.last_position_m is not None
+        last = self.service.last
+        assert last is not None and last.status.position_m is not None
         where = point_ahead(
-            np.asarray(self.service.plans[-1]["waypoints"]), loop.last_position_m[:2], ahead_m
+            np.asarray(self.service.plans[-1]["waypoints"]),
+            np.asarray(last.status.position_m[:2]),
+            ahead_m,
         )
         if where is None or where[2] < radius_m + self._margin_m + GOAL_KEEP_OUT_M:
             return
@@ -351,6 +351,7 @@ def bare_plan_ms(run: MissionRun, planner: GridPlanner, repeats: int = 3) -> lis
     """Per replan of the mission: the median time of ``GridPlanner.plan`` (same start, goal,
     zones and clearance as the replan) in this process, ms."""
     goal = run.cfg.mission.goal
+    assert goal is not None, "the benchmark's missions have a goal"
     clearance = run.cfg.mission.clearance_m
     out = []
     for plan in run.summary["plans"]:

@@ -88,11 +88,12 @@ class Flight:
 
     def progress(self) -> float:
         """Fraction of the straight start-goal distance covered."""
-        loop = self.service.loop
-        if loop is None or loop.last_position_m is None:
+        last = self.service.last
+        goal = self.cfg.mission.goal
+        if last is None or last.status.position_m is None or goal is None:
             return 0.0
-        (sx, sy), (gx, gy) = self.cfg.mission.start, self.cfg.mission.goal
-        p = loop.last_position_m
+        (sx, sy), (gx, gy) = self.cfg.mission.start, goal
+        p = last.status.position_m
         return math.hypot(p[0] - sx, p[1] - sy) / math.hypot(gx - sx, gy - sy)
 
     def restart_stub(self) -> None:

@@ -37,17 +37,19 @@ def test_short_gap_is_bridged_and_long_gap_resumes_from_here(tmp_path: Path) -> 
         stub_args=("--log", str(stub_log)),
     ) as f:
         assert f.relay is not None
-        loop = f.service.loop
         f.wait_until("the track phase", lambda: f.progress() > 0.25)
-        loop = f.service.loop
-        assert loop is not None
-        bridged_before = loop.stats.bridged
+
+        def bridged() -> int:
+            last = f.service.last
+            return 0 if last is None else last.counters.bridged
+
+        bridged_before = bridged()
         t_gap = f.service.now()
         f.relay.pause()
         time.sleep(0.2)  # < state_timeout_s = 0.3
         f.relay.resume()
         time.sleep(0.5)
-        assert loop.stats.bridged > bridged_before
+        assert bridged() > bridged_before
         assert f.events("link_lost") == []
         # The long gap: 2 s, both directions.
         f.wait_until("more track", lambda: f.progress() > 0.45)

@@ -1,11 +1,12 @@
-"""Issue 5 leftovers: the ArduPilot flavour, an autopilot already armed at start, and SIGTERM to
-a ``mission-service run`` subprocess mid-flight."""
+"""Start-up and shutdown wiring in real time: the ArduPilot flavour's GUID_OPTIONS exchange, a
+signal to a ``mission-service run`` subprocess mid-flight, and an output folder that cannot be
+written (refused before anything reaches the autopilot). An autopilot armed at start and the
+boot heading are mission logic, flown in lock-step (``tests/lockstep``)."""
 
 from __future__ import annotations
 
 import csv
 import json
-import math
 import signal
 import socket
 import subprocess
@@ -16,9 +17,7 @@ from pathlib import Path
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
-from mission_service.config import Config
 from mission_service.demo import free_port, stop_process
-from tests.faults.conftest import GroundStation
 from tests.flight_harness import cfg_port, flight, flight_config, stub_command
 
 pytestmark = pytest.mark.slow
@@ -34,26 +33,8 @@ def test_ardupilot_guided_with_confirmed_thrust_option_completes(tmp_path: Path)
     assert f.summary()["reached_goal"] is True
 
 
-def test_already_armed_autopilot_is_not_armed_again(tmp_path: Path, gcs: GroundStation) -> None:
-    def arm_first(cfg: Config, relay: object) -> None:
-        from sitl_stub.relay import UdpRelay
-
-        assert isinstance(relay, UdpRelay)
-        deadline = time.monotonic() + 20.0
-        while relay.stub_addr is None:
-            assert time.monotonic() < deadline, "the stub never sent anything"
-            time.sleep(0.05)
-        gcs.command(relay.stub_addr, mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
-
-    with flight(tmp_path, mission=SHORT, relay_seed=5, before_service=arm_first) as f:
-        code = f.finish()
-    assert code == 0
-    engaged = f.events("engaged")
-    assert engaged and engaged[0]["already_armed"] is True
-    assert f.summary()["reached_goal"] is True
-
-
-def test_sigterm_mid_flight_holds_flushes_and_exits_0(tmp_path: Path) -> None:
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGHUP])
+def test_a_signal_mid_flight_holds_flushes_and_exits_0(tmp_path: Path, signum: int) -> None:
     cfg = flight_config(free_port(), free_port(socket.SOCK_STREAM), mission=SHORT)
     config_file = tmp_path / "run.toml"
     config_file.write_text(
@@ -85,7 +66,7 @@ def test_sigterm_mid_flight_holds_flushes_and_exits_0(tmp_path: Path) -> None:
             if "phase: track" in line:
                 break
         time.sleep(2.0)
-        run.send_signal(signal.SIGTERM)
+        run.send_signal(signum)
         code = run.wait(timeout=30.0)
         time.sleep(1.0)  # let the stub log the mode it was left in
     finally:
@@ -104,23 +85,32 @@ def test_sigterm_mid_flight_holds_flushes_and_exits_0(tmp_path: Path) -> None:
     assert last["mode"] == "AUTO.LOITER" and last["armed"] == "1"
 
 
-def test_a_vehicle_booted_at_another_heading_keeps_it(tmp_path: Path) -> None:
-    """No ``[mission] yaw_deg``: the take-off heading is kept for the whole flight."""
+def test_an_output_folder_that_cannot_be_written_exits_2_before_arming(tmp_path: Path) -> None:
+    cfg = flight_config(free_port(), free_port(socket.SOCK_STREAM), mission=SHORT)
+    config_file = tmp_path / "run.toml"
+    config_file.write_text(
+        f'[mission]\nterrain = "{cfg.mission.terrain}"\n'
+        f'[mavlink]\nurl = "{cfg.mavlink.url}"\n[zenoh]\nlisten = ["{cfg.zenoh.listen[0]}"]\n'
+    )
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a folder\n")
     stub_log = tmp_path / "stub.csv"
-    boot_yaw_enu_deg = 120.0
-    with flight(
-        tmp_path,
-        mission=SHORT,
-        stub_args=("--yaw-deg", str(boot_yaw_enu_deg), "--log", str(stub_log)),
-    ) as f:
-        assert f.finish() == 0
+    stub = subprocess.Popen(
+        stub_command(cfg, cfg_port(cfg), ("--log", str(stub_log)), "sitl_stub"),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        cmd = [sys.executable, "-m", "mission_service", "run", "--config", str(config_file)]
+        done = subprocess.run(
+            [*cmd, "--out", str(blocker / "out")], capture_output=True, text=True, timeout=60
+        )
+        time.sleep(0.5)  # the stub logs at 50 Hz: its rows cover the whole attempt
+    finally:
+        stop_process(stub)
+    assert done.returncode == 2
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and "--out" in lines[0] and "a-file" in lines[0], done.stderr
     with stub_log.open() as fh:
-        rows = [r for r in csv.DictReader(fh) if r["mode"] == "OFFBOARD"]
-    assert len(rows) > 200
-    worst = 0.0
-    for r in rows:
-        qw, qx, qy, qz = (float(r[k]) for k in ("qw", "qx", "qy", "qz"))
-        yaw_ned = math.atan2(2 * (qw * qz + qx * qy), 1 - 2 * (qy * qy + qz * qz))
-        yaw_enu = math.degrees(math.pi / 2 - yaw_ned)
-        worst = max(worst, abs((yaw_enu - boot_yaw_enu_deg + 180.0) % 360.0 - 180.0))
-    assert worst < 5.0, f"heading wandered {worst:.1f} deg from the take-off heading"
+        rows = list(csv.DictReader(fh))
+    assert rows and all(r["armed"] == "0" and r["mode"] == "AUTO.LOITER" for r in rows)

@@ -31,7 +31,7 @@ def _report_until_applied(f: Flight, endpoint: str, threat: dict[str, float | st
     key = f"{f.cfg.zenoh.prefix}/threats/{threat['id']}"
     try:
         deadline = time.monotonic() + 20.0
-        while not any(t.id == threat["id"] for t in f.service.book.active()):
+        while not any(t.id == threat["id"] for t in f.service.desk.book.active()):
             assert time.monotonic() < deadline, f"threat {threat['id']} never arrived"
             session.put(key, json.dumps(threat).encode())
             time.sleep(0.25)

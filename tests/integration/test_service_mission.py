@@ -1,13 +1,16 @@
-"""The daemon against the SITL stub over loopback UDP and Zenoh: whole missions, in real time.
+"""The daemon against the SITL stub over loopback UDP and Zenoh, in real time: the wiring.
 
-The oracle is the flight log itself, re-read from CSV and checked here against the terrain and
-the threat geometry, not the summary's own numbers.
+The mission logic is tested in lock-step (``tests/lockstep``); these flights check that the
+real sockets, processes and sessions carry it: reports from another process, bad reports only
+counted, threats in every phase of a real flight, a tracker re-reporting a far threat. The oracle
+is the flight log re-read from CSV, checked here against the terrain and the threat geometry.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import threading
 import time
 from pathlib import Path
 
@@ -17,114 +20,175 @@ import zenoh
 from mission_service.adapters.zenoh_bus import zenoh_config
 from mission_service.config import Config
 from mission_service.core.metrics import LogRow
-from mission_service.core.mission import Phase
 from mission_service.core.terrain import Terrain
-from tests.flight_harness import flight
+from tests.flight_harness import Flight, flight
 
 pytestmark = pytest.mark.slow
+SHORT = {"start": [5.0, 5.0], "goal": [30.0, 30.0]}
 
 
 def _tracked(rows: list[LogRow]) -> list[LogRow]:
     return [r for r in rows if r.phase in ("track", "hold")]
 
 
-def _check_flight_envelope(rows: list[LogRow], terrain: Terrain, clearance_m: float) -> None:
+def _check_flight_envelope(rows: list[LogRow], terrain: Terrain, f: Flight) -> None:
     tracked = _tracked(rows)
     assert len(tracked) > 500
     err = max(math.dist((r.x, r.y, r.z), (r.ref_x, r.ref_y, r.ref_z)) for r in tracked)
     assert err <= 0.5, f"max |position - reference| {err:.3f} m"
     lowest = min(r.z - float(terrain.height_at(r.x, r.y)) for r in tracked)
-    assert lowest >= clearance_m - 0.1, f"came down to {lowest:.3f} m above the terrain"
-    assert max(max(abs(r.jx), abs(r.jy), abs(r.jz)) for r in rows) <= 70.0 + 1e-6
-    assert max(max(abs(r.ax), abs(r.ay)) for r in rows) <= 20.0 + 1e-6
+    assert lowest >= f.cfg.mission.clearance_m - 0.1, f"came down to {lowest:.3f} m"
+    mpc = f.service.setup.mpc
+    assert max(max(abs(r.jx), abs(r.jy), abs(r.jz)) for r in rows) <= mpc.jerk_max_m_s3 + 1e-6
+    assert max(max(abs(r.ax), abs(r.ay)) for r in rows) <= mpc.acc_xy_max_m_s2 + 1e-6
     assert all(0.0 <= r.thrust <= 1.0 for r in rows)
 
 
-def test_full_mission_reaches_goal_within_limits(tmp_path: Path) -> None:
-    with flight(tmp_path) as f:
-        code = f.finish()
-    assert code == 0
+def _landed_at_goal(f: Flight) -> None:
     rows = f.rows()
-    _check_flight_envelope(rows, f.terrain, f.cfg.mission.clearance_m)
-    phases = [r.phase for r in rows]
-    assert phases[0] == "takeoff" and phases[-1] == "land"
-    gx, gy = f.cfg.mission.goal
-    last_hold = [r for r in rows if r.phase == "hold"][-1]
-    assert math.hypot(last_hold.x - gx, last_hold.y - gy) < 0.5
+    assert rows[0].phase == "takeoff" and rows[-1].phase == "land"
+    gx, gy = f.cfg.mission.goal or (math.nan, math.nan)
+    last = rows[-1]
+    assert math.hypot(last.x - gx, last.y - gy) < 0.5
+    assert last.z - float(f.terrain.height_at(last.x, last.y)) < 0.2
+    assert f.events("disarmed") and f.events("mission_completed")
     assert f.summary()["reached_goal"] is True
-    # It landed: the last rows are on the terrain.
-    assert rows[-1].z - float(f.terrain.height_at(rows[-1].x, rows[-1].y)) < 0.2
 
 
-def _publish_raw(cfg: Config, items: list[tuple[str, bytes]]) -> None:
+def _session(cfg: Config) -> zenoh.Session:
+    """A peer of the service's session, returned once the service's liveliness token is seen
+    (the routes are up, so a put reaches its subscriber)."""
     session = zenoh.open(zenoh_config("peer", (), cfg.zenoh.listen))
-    try:
-        time.sleep(0.5)  # let the peers' routes settle; the subscriber is declared already
-        for key_id, payload in items:
-            session.put(f"{cfg.zenoh.prefix}/threats/{key_id}", payload)
-    finally:
-        session.close()  # type: ignore[no-untyped-call]
+    token = f"{cfg.zenoh.prefix}/vehicles/{cfg.vehicle.id}/alive"
+    deadline = time.monotonic() + 10.0
+    while not list(session.liveliness().get(token, timeout=0.5)):
+        assert time.monotonic() < deadline, "the service's session is not reachable"
+    return session
 
 
-def test_threat_from_another_process_is_avoided_and_bad_reports_only_count(tmp_path: Path) -> None:
-    radius = 6.0
-    with flight(tmp_path) as f:
-        f.wait_until("the track phase", lambda: f.progress() > 0.25)
-        bad = [
-            ("b1", b"{not json"),
-            ("b2", json.dumps({"id": "b2", "x": "ten", "y": 3.0}).encode()),
-            ("b3", b'{"id": "b3", "x": NaN, "y": 3.0}'),
-            ("b4", json.dumps({"id": "b4", "x": 20.0, "y": 20.0, "radius_m": -1.0}).encode()),
-            ("b5", json.dumps({"id": "b5", "x": 900.0, "y": 900.0, "radius_m": 5.0}).encode()),
-        ]
-        _publish_raw(f.cfg, bad)
-        f.wait_until("five rejections", lambda: f.service.book.counters().received >= 5, 10.0)
-        assert f.service.book.active() == ()
-        assert f.service.counters.replans_requested == 0
-        # A threat on the path still ahead, from a separate process.
-        plan = f.service.plans[0]["waypoints"]
-        tx, ty = plan[int(len(plan) * 0.65)][:2]
-        f.threat_cli("add", "t1", str(tx), str(ty), "--radius-m", str(radius))
+def test_bad_reports_only_count_and_a_far_tracker_at_2_hz_does_not_slow_the_flight(
+    tmp_path: Path,
+) -> None:
+    with flight(tmp_path, mission=SHORT) as f:
+        f.wait_until("the track phase", lambda: f.progress() > 0.1)
+        session = _session(f.cfg)
+        key = f"{f.cfg.zenoh.prefix}/threats"
+
+        def flying() -> bool:
+            last = f.service.last
+            return f.thread.is_alive() and (
+                last is None or last.status.state in ("takeoff", "track")
+            )
+
+        try:
+            bad = [
+                ("b1", b"{not json"),
+                ("b2", json.dumps({"id": "b2", "x": "ten", "y": 3.0}).encode()),
+                ("b3", b'{"id": "b3", "x": NaN, "y": 3.0}'),
+                ("b4", json.dumps({"id": "b4", "x": 20.0, "y": 20.0, "radius_m": -1.0}).encode()),
+                ("b5", json.dumps({"id": "b5", "x": 900.0, "y": 900.0, "radius_m": 5.0}).encode()),
+            ]
+            for key_id, payload in bad:
+                session.put(f"{key}/{key_id}", payload)
+            k = 0
+            while flying():
+                k += 1
+                report = {"id": "radar", "x": 45.0 + 0.2 * math.sin(k), "y": 5.0, "radius_m": 3.0}
+                session.put(f"{key}/radar", json.dumps(report).encode())
+                time.sleep(0.5)  # the tracker's own rate, 2 Hz
+                assert k < 400
+        finally:
+            session.close()  # type: ignore[no-untyped-call]
         code = f.finish()
     assert code == 0
     s = f.summary()
     counters = s["status"]["threats"]
-    assert counters["accepted"] == 1
     assert sum(counters["rejected"].values()) == 5
-    assert [r["threat_id"] for r in s["replans"]] == ["t1"]
-    latency_ms = s["replans"][0]["latency_ms"]
-    assert 0.0 < latency_ms < 2000.0
+    assert counters["accepted"] >= 10
+    assert s["replans"] == [] and len(f.service.plans) == 1
     rows = f.rows()
-    _check_flight_envelope(rows, f.terrain, f.cfg.mission.clearance_m)
-    new_version = max(r.plan_version for r in rows)
-    assert new_version > 0
-    flown_new = [r for r in _tracked(rows) if r.plan_version == new_version]
-    closest = min(math.hypot(r.x - tx, r.y - ty) for r in flown_new)
-    assert closest >= radius, f"came within {closest:.2f} m of the threat centre"
-    assert s["reached_goal"] is True
+    _check_flight_envelope(rows, f.terrain, f)
+    track = [r.t for r in rows if r.phase == "track"]
+    planned = f.service.plans[0]["duration_s"]
+    assert abs((track[-1] - track[0]) / planned - 1.0) <= 0.15
+    _landed_at_goal(f)
 
 
-def test_threat_blocking_every_path_holds_then_resumes(tmp_path: Path) -> None:
-    with flight(tmp_path) as f:
-        f.wait_until("the track phase", lambda: f.progress() > 0.2)
-        gx, gy = f.cfg.mission.goal
-        f.threat_cli("add", "wall", str(gx), str(gy), "--radius-m", "8")
-        loop = f.service.loop
-        assert loop is not None
-        f.wait_until("holding", lambda: loop.mission.blocked, 10.0)
-        time.sleep(3.0)  # hold for a while: the vehicle must come to rest
-        held_at = loop.last_position_m
-        assert held_at is not None and loop.mission.phase is Phase.TRACK
-        f.threat_cli("remove", "wall")
-        f.wait_until("resuming", lambda: not loop.mission.blocked, 10.0)
+def test_threats_added_removed_and_expiring_in_every_phase_over_zenoh(tmp_path: Path) -> None:
+    """Take-off: a zone on the route; track: one ahead from another process (the CLI), avoided;
+    the hover at the goal: one nearby that expires; the landing: a removal. It ends landed and
+    disarmed at the goal, exit 0."""
+    with flight(tmp_path, mission=SHORT) as f:
+        f.wait_until(
+            "the take-off",
+            lambda: f.service.last is not None and (f.service.last.status.log_phase == "takeoff"),
+        )
+        plan = f.service.plans[0]["waypoints"]
+        mx, my = plan[len(plan) // 3][:2]
+        f.threat_cli("add", "early", str(mx), str(my + 1.0), "--radius-m", "2")
+        f.wait_until("tracking", lambda: f.progress() > 0.35)
+        plan = f.service.plans[-1]["waypoints"]
+        tx, ty = plan[int(len(plan) * 0.7)][:2]
+        f.threat_cli("add", "ahead", str(tx), str(ty), "--radius-m", "3")
+        f.wait_until(
+            "hovering at the goal",
+            lambda: f.service.last is not None and (f.service.last.status.state == "hold"),
+            120.0,
+        )
+        gx, gy = f.cfg.mission.goal or (0.0, 0.0)
+        f.threat_cli("add", "brief", str(gx - 8.0), str(gy), "--radius-m", "2", "--ttl-s", "1")
+        f.wait_until(
+            "landing",
+            lambda: f.service.last is not None and (f.service.last.status.state == "land"),
+            30.0,
+        )
+        f.threat_cli("remove", "ahead")
         code = f.finish()
     assert code == 0
-    s = f.summary()
-    assert any(e["type"] == "no_path" for e in s["events"])
-    assert s["reached_goal"] is True
+    kinds = [e["type"] for e in f.service.events]
+    assert "threat_expired" in kinds and "threat_removed" in kinds
+    assert "evaded" not in kinds
+    replanned = [e["threat_id"] for e in f.events("replanned")]
+    assert "ahead" in replanned
     rows = f.rows()
-    _check_flight_envelope(rows, f.terrain, f.cfg.mission.clearance_m)
-    # While blocked the log says hold and the vehicle is nearly still by the end of it.
-    blocked_rows = [r for r in rows if r.phase == "hold" and math.hypot(r.x - gx, r.y - gy) > 5]
-    assert blocked_rows, "no hold rows away from the goal"
-    assert math.hypot(blocked_rows[-1].vx, blocked_rows[-1].vy) < 0.2
+    _check_flight_envelope(rows, f.terrain, f)
+    version = next(e["version"] for e in f.events("replanned") if e["threat_id"] == "ahead")
+    flown = [r for r in _tracked(rows) if r.plan_version >= version]
+    assert min(math.hypot(r.x - tx, r.y - ty) for r in flown) >= 3.0
+    _landed_at_goal(f)
+
+
+def test_status_and_state_are_published(tmp_path: Path) -> None:
+    """``.../state`` at 5 Hz or more with the contract's fields, ``.../status`` answered."""
+    states: list[dict[str, object]] = []
+    lock = threading.Lock()
+    with flight(tmp_path, mission={"start": [5.0, 5.0], "goal": [12.0, 12.0]}) as f:
+        session = _session(f.cfg)
+        vehicle = f"{f.cfg.zenoh.prefix}/vehicles/{f.cfg.vehicle.id}"
+
+        def on_state(sample: zenoh.Sample) -> None:
+            with lock:
+                states.append(json.loads(sample.payload.to_bytes()))
+
+        sub = session.declare_subscriber(f"{vehicle}/state", on_state)
+        try:
+            f.wait_until("tracking", lambda: f.progress() > 0.2)
+            t0 = time.monotonic()
+            with lock:
+                n0 = len(states)
+            time.sleep(2.0)
+            with lock:
+                rate = (len(states) - n0) / (time.monotonic() - t0)
+            replies = list(session.get(f"{vehicle}/status", timeout=2.0))
+            assert replies and replies[0].ok is not None
+            status = json.loads(replies[0].ok.payload.to_bytes())
+        finally:
+            sub.undeclare()  # type: ignore[no-untyped-call]
+            session.close()  # type: ignore[no-untyped-call]
+        assert f.finish() == 0
+    assert rate >= 5.0
+    last = states[-1]
+    for key in ("t", "phase", "position_m", "velocity_m_s", "armed", "plan_version"):
+        assert key in last
+    assert status["mission"]["id"] == "startup" and status["mission"]["state"] == "track"
+    assert status["mission"]["remaining_m"] > 0.0

@@ -12,11 +12,12 @@ import networkx as nx
 import numpy as np
 import pytest
 
+from mission_service.core.planning import PlanRequest, PlanResult, RouteCache, solve_request
 from mission_service.core.reference import ReferenceLimits
 from mission_service.core.route import RoutePlanner, RouteSettings
 from mission_service.core.terrain import Terrain
 from mission_service.core.terrain_gen import fractal_terrain
-from mission_service.planner_worker import PlannerWorker, PlanRequest, PlanResult, solve_request
+from mission_service.planner_worker import PlannerWorker, WorkerDiedError
 from mission_service.types import NoFlyZone
 
 ALPHA = 1.0
@@ -45,6 +46,8 @@ def _request(version: int, goal: tuple[float, float] = (20.0, 18.0), **kw: objec
         "t_switch_s": 5.0,
         "initial": None,
         "received_s": 4.9,
+        "alpha": ALPHA,
+        "speed_m_s": 2.0,
     }
     fields.update(kw)
     return PlanRequest(**fields)  # type: ignore[arg-type]
@@ -76,7 +79,7 @@ def _nx_cost(
 def test_solve_request_equals_a_direct_plan_and_the_optimum(terrain: Terrain) -> None:
     route = RoutePlanner(terrain, SETTINGS)
     req = _request(3)
-    result = solve_request(route, req)
+    result = solve_request(RouteCache(terrain, SETTINGS), req, time.perf_counter)
     assert result.error is None and result.request is req
     assert result.path is not None and result.trajectory is not None
     direct = route.plan(req.start_xy, req.goal_xy, req.no_fly, from_vehicle=True)
@@ -88,8 +91,9 @@ def test_solve_request_equals_a_direct_plan_and_the_optimum(terrain: Terrain) ->
 
 
 def test_unreachable_goal_sets_error_and_never_raises(terrain: Terrain) -> None:
-    route = RoutePlanner(terrain, SETTINGS)
-    result = solve_request(route, _request(4, goal=(15.0, 15.0), no_fly=RING))
+    result = solve_request(
+        RouteCache(terrain, SETTINGS), _request(4, goal=(15.0, 15.0), no_fly=RING)
+    )
     assert result.path is None and result.trajectory is None
     assert result.error is not None and "no path" in result.error
 
@@ -125,28 +129,45 @@ def test_worker_answers_coalesces_and_reports_errors(
     direct = RoutePlanner(terrain, SETTINGS).plan((2.0, 3.0), (20.0, 18.0), first.request.no_fly)
     assert first.path.cost == pytest.approx(direct.cost, rel=1e-12)
 
-    # A burst queued while the child cannot run (SIGSTOP): only the newest is planned.
+    # A burst while the child cannot run (SIGSTOP): the first is in the child, the newest waits
+    # behind it, the ones between are never sent (the pipe stays short; submit never blocks).
     pid = worker._proc.pid
     assert pid is not None
     os.kill(pid, signal.SIGSTOP)
     try:
-        for v in range(2, 12):
-            worker.submit(_request(v, goal=(20.0, 4.0 + v)))
+        for v in range(2, 2000):
+            worker.submit(_request(v, goal=(20.0, 4.0 + v % 10)))
     finally:
         os.kill(pid, signal.SIGCONT)
-    answers = _collect(worker, 11)
-    assert [r.request.version for r in answers] == [11]
-    newest = answers[-1]
-    assert newest.path is not None and newest.path.waypoints_m[-1, 1] == pytest.approx(15.0)
-    # A burst while it runs: it may finish one it had taken (more only if this process is
-    # descheduled mid-burst for longer than a plan); the newest is always answered, last.
-    for v in range(13, 23):
-        worker.submit(_request(v, goal=(20.0, 4.0 + v - 11)))
-    burst = _collect(worker, 22)
-    versions = [r.request.version for r in burst]
-    assert versions[-1] == 22
-    assert versions == sorted(set(versions))
+    answers = _collect(worker, 1999)
+    assert [r.request.version for r in answers] == [2, 1999]
 
-    worker.submit(_request(23, goal=(15.0, 15.0), no_fly=RING))
-    (blocked,) = _collect(worker, 23)
+    worker.submit(_request(2000, goal=(15.0, 15.0), no_fly=RING))
+    (blocked,) = _collect(worker, 2000)
     assert blocked.path is None and blocked.error is not None and "no path" in blocked.error
+
+
+def test_a_dead_worker_is_reported_and_restarted(worker: PlannerWorker) -> None:
+    pid = worker._proc.pid
+    assert pid is not None
+    os.kill(pid, signal.SIGKILL)
+    worker._proc.join(5.0)
+    with pytest.raises(WorkerDiedError):
+        worker.poll()
+    worker.restart()
+    assert worker.alive and worker.restarts == 1
+    worker.submit(_request(5))
+    (answer,) = _collect(worker, 5)
+    assert answer.error is None
+
+
+def test_a_hung_worker_is_replaced_and_its_request_dropped(worker: PlannerWorker) -> None:
+    pid = worker._proc.pid
+    assert pid is not None
+    os.kill(pid, signal.SIGSTOP)  # hung: alive, never answers
+    worker.submit(_request(6))
+    assert worker.busy and worker.poll() == []
+    worker.restart()
+    assert not worker.busy and worker._proc.pid != pid
+    worker.submit(_request(7))
+    assert [r.request.version for r in _collect(worker, 7)] == [7]
