@@ -8,7 +8,6 @@ Relative paths resolve against the folder of the config file.
 
 from __future__ import annotations
 
-import math
 import os
 import tomllib
 from collections.abc import Mapping
@@ -23,9 +22,12 @@ from mission_service.types import GRAVITY_M_S2
 
 ENV_PREFIX = "MISSION_"
 
+MAX_CONFIG_BYTES = 1 << 20
+"""A config file larger than this (1 MiB) is refused before it is parsed."""
+
 
 class _Section(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True, strict=False)
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=False, allow_inf_nan=False)
 
 
 class VehicleConfig(_Section):
@@ -98,6 +100,8 @@ class MavlinkConfig(_Section):
     """... or the name of an environment variable holding the 64 hex digits."""
     require_signing: bool = False
     """Drop (and count) every unsigned or wrongly signed incoming message."""
+    strict_key_permissions: bool = False
+    """Refuse a signing key file its group or others may read or write (default: a warning)."""
 
 
 class ZenohConfig(_Section):
@@ -106,7 +110,10 @@ class ZenohConfig(_Section):
     mode: Literal["peer", "client"] = "peer"
     listen: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
     connect: tuple[str, ...] = ()
-    prefix: str = Field(default="fleet", pattern=r"^[A-Za-z0-9_.\-/]{1,128}$")
+    prefix: str = Field(
+        default="fleet", max_length=128, pattern=r"^[A-Za-z0-9_.\-]+(/[A-Za-z0-9_.\-]+)*$"
+    )
+    """Chunks of letters, digits, ``_``, ``.``, ``-`` joined by ``/`` (no empty chunk)."""
     max_radius_m: float = Field(default=100.0, gt=0.0)
     allow_non_loopback: bool = False
     """Listening beyond 127.0.0.1 must be asked for explicitly (Zenoh's default is everywhere)."""
@@ -114,8 +121,18 @@ class ZenohConfig(_Section):
     """A full Zenoh JSON5 config (TLS, user/password, access control) used instead of the
     fields above; the loopback rule still applies to its listen endpoints."""
     threat_hmac_key_file: Path | None = None
-    """Threat reports must carry a valid HMAC-SHA256 (hex, field ``hmac``) under this key."""
+    """Threat reports and removals must be signed with this key (core.signed; hex or raw)."""
     threat_hmac_key_env: str | None = None
+    command_hmac_key_file: Path | None = None
+    """Operator commands must be signed with this key (the same scheme)."""
+    command_hmac_key_env: str | None = None
+    strict_key_permissions: bool = False
+    """Refuse an HMAC key file its group or others may read or write (default: a warning)."""
+    sender: str | None = Field(default=None, pattern=r"^[A-Za-z0-9_.@\-]{1,64}$")
+    """The ``sender`` this host signs as (``threat``, ``command``); default ``user@host``."""
+    seq_file: Path | None = None
+    """Where the signer's last ``seq`` is kept; default ``$XDG_STATE_HOME/mission-service/seq``
+    (or ``~/.local/state/mission-service/seq``)."""
 
 
 class Config(_Section):
@@ -144,6 +161,10 @@ class Config(_Section):
         return GRAVITY_M_S2 / self.vehicle.hover_thrust
 
 
+def _first_line(err: BaseException) -> str:
+    return (str(err).splitlines() or [type(err).__name__])[0][:200]
+
+
 def _format_error(err: ValidationError, source: str) -> str:
     first = err.errors()[0]
     loc = ".".join(str(p) for p in first["loc"]) or "(top level)"
@@ -162,7 +183,7 @@ def _apply_env(data: dict[str, Any], environ: Mapping[str, str]) -> dict[str, An
         section, key = section.lower(), key.lower()
         try:
             value: Any = tomllib.loads(f"v = {raw}")["v"]
-        except tomllib.TOMLDecodeError:
+        except (ValueError, RecursionError):
             value = raw
         target = out.setdefault(section, {})
         if not isinstance(target, dict):
@@ -174,7 +195,7 @@ def _apply_env(data: dict[str, Any], environ: Mapping[str, str]) -> dict[str, An
 _PATH_KEYS = {
     "mission": ("terrain", "obstacles"),
     "mavlink": ("signing_key_file",),
-    "zenoh": ("config_file", "threat_hmac_key_file"),
+    "zenoh": ("config_file", "threat_hmac_key_file", "command_hmac_key_file", "seq_file"),
 }
 
 
@@ -185,6 +206,8 @@ def _resolve_paths(data: dict[str, Any], base: Path) -> dict[str, Any]:
             continue
         for key in keys:
             value = table.get(key)
+            if isinstance(value, str) and "\0" in value:
+                raise InputError(f"{section}.{key}: a path cannot hold a NUL character")
             if isinstance(value, str) and value and not Path(value).is_absolute():
                 table[key] = str((base / value).resolve())
     return data
@@ -202,22 +225,22 @@ def config_from_mapping(
     if base_dir is not None:
         merged = _resolve_paths(merged, base_dir)
     try:
-        cfg = Config.model_validate(merged)
+        return Config.model_validate(merged)
     except ValidationError as err:
         raise InputError(_format_error(err, source)) from None
-    for name, value in (("mission.start", cfg.mission.start), ("mission.goal", cfg.mission.goal)):
-        if not all(math.isfinite(v) for v in value):
-            raise InputError(f"{source}: {name}: must be finite")
-    return cfg
 
 
 def load_config(path: Path, environ: Mapping[str, str] | None = None) -> Config:
-    """Read, override from the environment (default ``os.environ``) and validate a TOML file."""
-    text = read_text(path, "config")
+    """Read, override from the environment (default ``os.environ``) and validate a TOML file.
+
+    At most :data:`MAX_CONFIG_BYTES`; nesting deeper than the parser's recursion limit and
+    integers of more digits than Python converts are "not valid TOML" (InputError).
+    """
+    text = read_text(path, "config", max_bytes=MAX_CONFIG_BYTES)
     try:
         data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as err:
-        raise InputError(f"{path}: not valid TOML: {err}") from None
+    except (ValueError, RecursionError) as err:  # TOMLDecodeError is a ValueError
+        raise InputError(f"{path}: not valid TOML: {_first_line(err)}") from None
     return config_from_mapping(
         data,
         base_dir=path.resolve().parent,

@@ -7,6 +7,9 @@ log line, an exception or a ``repr``: errors name the file or variable and the r
   hex, as exactly 32 raw bytes; an environment variable holds hex digits.
 * MAVLink signing keys are 32 bytes (64 hex digits), as MAVLink 2 defines them; threat HMAC
   keys are at least 16 bytes (32 hex digits).
+* A key file that its group or others may read or write (``mode & 0o077``, checked on the file
+  opened, after symlinks) is warned about, naming the file; with ``strict`` (``[zenoh]
+  strict_key_permissions``, ``[mavlink] strict_key_permissions``) it is refused (InputError).
 
 MAVLink 2 signing (https://mavlink.io/en/guide/message_signing.html): the signature is the first
 6 bytes of ``SHA-256(secret_key + header + payload + CRC + link_id + timestamp)``; the timestamp
@@ -22,7 +25,10 @@ from __future__ import annotations
 
 import hashlib
 import hmac
+import logging
+import os
 import re
+import stat
 import struct
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -50,6 +56,8 @@ MAX_KEY_FILE_BYTES = 4096
 """A key file larger than this is not a key file."""
 
 _HEX_RE = re.compile(rb"(?:[0-9a-fA-F]{2})+")
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -85,13 +93,15 @@ def load_key(
     labels: tuple[str, str],
     min_bytes: int,
     exact: bool,
+    strict: bool = False,
 ) -> SecretKey | None:
     """The key named by ``key_file`` or ``key_env`` (None when neither is set).
 
     ``labels`` name the two settings in messages (``("mavlink.signing_key_file",
     "mavlink.signing_key_env")``); ``exact`` asks for exactly ``min_bytes`` bytes. InputError
-    for both set, an unreadable file, an unset variable or a malformed key; the message never
-    holds key material.
+    for both set, an unreadable file, an unset variable or a malformed key, and with ``strict``
+    a file its group or others may read or write (else a warning); the message never holds key
+    material.
     """
     if key_file is not None and key_env is not None:
         raise InputError(f"{labels[0]} and {labels[1]}: set only one of them")
@@ -99,6 +109,7 @@ def load_key(
         source = f"{labels[0]} {key_file}"
         try:
             with key_file.open("rb") as handle:
+                _check_mode(os.fstat(handle.fileno()).st_mode, source, strict)
                 raw = handle.read(MAX_KEY_FILE_BYTES + 1)
         except OSError as err:
             raise InputError(f"{source}: cannot read: {err.strerror}") from None
@@ -114,6 +125,19 @@ def load_key(
         value = _decode(text.encode(), source, raw_ok=False, min_bytes=min_bytes, exact=exact)
         return SecretKey(value, f"${key_env}")
     return None
+
+
+def _check_mode(mode: int, source: str, strict: bool) -> None:
+    """Warn about (or with ``strict`` refuse) a key file open to its group or others."""
+    if mode & 0o077 == 0:
+        return
+    problem = (
+        f"{source}: the key file may be read or written by its group or others "
+        f"(mode {stat.S_IMODE(mode):04o})"
+    )
+    if strict:
+        raise InputError(f"{problem}: refused (strict_key_permissions); chmod 600 it")
+    log.warning("%s; chmod 600 it", problem)
 
 
 def signing_timestamp(unix_s: float) -> int:

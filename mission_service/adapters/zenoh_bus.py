@@ -10,33 +10,50 @@ Key space (INTERFACE.md "Zenoh"), with ``P = {prefix}`` and ``V = P/vehicles/{ve
 Every session is opened in peer or client mode with multicast scouting off and, unless the caller
 explicitly allows more, listens on loopback only (Zenoh's own default scouts by multicast and
 listens on every interface). With ``[zenoh] config_file`` the session is that Zenoh JSON5 file
-(TLS, ``transport/auth/usrpwd``, ``access_control``; see ``configs/zenoh-tls.json5``), with
-multicast scouting forced off and the same loopback rule on its listen endpoints (a file that
-sets none would listen on every interface, Zenoh's default, so it must set them).
+(TLS, ``transport/auth/usrpwd``, ``access_control``; see ``configs/zenoh-tls.json5``), with the
+same loopback rule on its listen endpoints (a file that sets none would listen on every
+interface, Zenoh's default, so it must set them). Every session, built or from a file, also gets
+(:func:`restrict_session`): gossip scouting off and nothing auto-connected from what gossip tells
+(``scouting/gossip/enabled = false``, ``multihop = false``, ``autoconnect = []``: it talks to the
+endpoints configured and to those that dial it, never to peers it has only heard of), and
+messages of at most :data:`MAX_MESSAGE_BYTES` (1 MiB, ``transport/link/rx/max_message_size``;
+Zenoh's default is 1 GiB: a larger message is dropped by Zenoh before any of it reaches Python).
 
-With ``[zenoh] threat_hmac_key_file`` / ``_env`` the bus exposes the key
-(:attr:`ZenohBus.threat_hmac_key`, for :func:`~mission_service.core.threats.parse_threat` and
-:func:`~mission_service.core.threats.check_removal`); :func:`publish_threat` and
-:func:`remove_threat` sign with it (a ``stamp`` is added to the report, a DELETE carries the
-signed ``{"delete", "stamp", "hmac"}`` object as its attachment).
+Threat reports. With ``[zenoh] threat_hmac_key_file`` / ``_env`` every PUT and DELETE on
+``P/threats/**`` is authenticated *on Zenoh's callback thread, before the inbox*
+(:class:`~mission_service.adapters.message_auth.Authenticator`: the signature over the operation
+and full key, the stamp's freshness, then the sender's ``seq``; see
+:mod:`mission_service.core.signed`). A message that fails is counted by reason
+(:meth:`ZenohBus.inbox_stats`, ``rejected``), logged at a bounded rate and dropped: it never
+reaches the inbox, so nothing unauthenticated can delay, displace or evict an authenticated
+event or wake the service. Without a key every event goes in, and anyone on the bus can add and
+remove zones. :func:`publish_threat` and :func:`remove_threat` sign with the key when there is
+one (a DELETE carries the signed ``{"sender", "seq", "stamp", "hmac"}`` as its attachment).
 
-The threat subscriber does no parsing on Zenoh's thread: it records ``(key, kind, payload,
-receipt times)`` into a :class:`ThreatInbox`, which keeps only the newest event per key (flood
-isolation: a key reported 1,000 times between two drains holds one slot, so it delays no other
-key) and at most ``max_keys`` keys (memory bound; a new key beyond it is dropped and counted).
-The service drains the inbox and parses with :mod:`mission_service.core.threats`.
+The inbox (:class:`ThreatInbox`) keeps only the newest event per key (a key reported 1,000 times
+between two drains holds one slot, so it delays no other key) and at most ``max_keys`` pending
+keys *per sender* (the authenticated ``sender``; every event shares one anonymous sender when
+there is no key): one sender's flood of keys cannot lock another's out. The service drains it and
+parses with :mod:`mission_service.core.threats`, without a key (the events are authenticated).
+
+Status. The ``V/status`` queryable answers from a snapshot, the JSON bytes of the last
+:meth:`ZenohBus.set_status_snapshot` (the service refreshes it, e.g. with every state
+publication), so a query costs no computation; queries beyond a token bucket
+(:data:`STATUS_QUERIES_PER_S`, burst :data:`STATUS_BURST`, for all queriers together) get an
+error reply ``rate limited`` and are counted (:meth:`ZenohBus.status_stats`).
 """
 
 from __future__ import annotations
 
 import ipaddress
 import json
+import logging
 import math
 import os
 import threading
 import time
 from collections.abc import Callable, Iterable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from types import TracebackType
 from typing import Any, Literal
@@ -44,16 +61,44 @@ from typing import Any, Literal
 import numpy as np
 import zenoh
 
+from mission_service.adapters.message_auth import (
+    Authenticator,
+    RejectionLog,
+    SeqFile,
+    default_sender,
+    default_seq_file,
+    sign_for_sending,
+)
 from mission_service.adapters.signing import MIN_HMAC_KEY_BYTES, load_key
 from mission_service.config import ZenohConfig
-from mission_service.core.threats import MAX_PAYLOAD_BYTES, ThreatReport, check_report, sign
+from mission_service.core.rate_limit import TokenBucket
+from mission_service.core.signed import (
+    DECODE_REASONS,
+    DEFAULT_MAX_SENDERS,
+    SIGNATURE_FIELDS,
+    Operation,
+    Rejection,
+)
+from mission_service.core.threats import MAX_PAYLOAD_BYTES, ThreatReport, check_report
 from mission_service.errors import InputError
 
 Clock = Callable[[], float]
 EventKind = Literal["put", "delete"]
 
-DEFAULT_MAX_KEYS = 1024
-"""Distinct threat keys the inbox holds between two drains."""
+log = logging.getLogger(__name__)
+
+DEFAULT_MAX_KEYS = 256
+"""Distinct threat keys one sender may have pending in the inbox between two drains."""
+
+MAX_MESSAGE_BYTES = 1 << 20
+"""The largest Zenoh message a session accepts (``transport/link/rx/max_message_size``)."""
+
+STATUS_QUERIES_PER_S = 20.0
+STATUS_BURST = 20
+"""The status queryable answers at most this many queries at once, then 20 a second."""
+
+STATUS_PROVIDER_PERIOD_S = 0.5
+"""With a status provider (and no fresher snapshot), it is called at most this often."""
 
 EPHEMERAL_LOOPBACK = "tcp/127.0.0.1:0"
 """The listen endpoint used when none is given: an ephemeral loopback port."""
@@ -105,9 +150,21 @@ def zenoh_config(
     _check_listen(listen_list, allow_non_loopback, "zenoh ")
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
-    conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("listen/endpoints", json.dumps(listen_list))
     conf.insert_json5("connect/endpoints", json.dumps(connect_list))
+    return restrict_session(conf)
+
+
+def restrict_session(conf: zenoh.Config) -> zenoh.Config:
+    """``conf`` with multicast and gossip scouting off, no auto-connection from what gossip
+    tells, and messages of at most :data:`MAX_MESSAGE_BYTES` (a smaller limit is kept)."""
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("scouting/gossip/enabled", "false")
+    conf.insert_json5("scouting/gossip/multihop", "false")
+    conf.insert_json5("scouting/gossip/autoconnect", "[]")
+    limit = json.loads(conf.get_json("transport/link/rx/max_message_size"))
+    if not isinstance(limit, int) or not 0 < limit <= MAX_MESSAGE_BYTES:
+        conf.insert_json5("transport/link/rx/max_message_size", str(MAX_MESSAGE_BYTES))
     return conf
 
 
@@ -130,7 +187,7 @@ def _endpoints(conf: zenoh.Config, which: Literal["listen", "connect"]) -> list[
 
 
 def config_from_file(path: Path, *, allow_non_loopback: bool = False) -> zenoh.Config:
-    """A Zenoh JSON5 config file, multicast scouting forced off, listen endpoints checked.
+    """A Zenoh JSON5 config file, :func:`restrict_session` applied, listen endpoints checked.
 
     InputError names the file when it cannot be loaded, and any listen endpoint that is not
     loopback unless ``allow_non_loopback`` (Zenoh's default listens on every interface).
@@ -139,9 +196,8 @@ def config_from_file(path: Path, *, allow_non_loopback: bool = False) -> zenoh.C
         conf = zenoh.Config.from_file(str(path))
     except (zenoh.ZError, OSError, ValueError) as err:
         raise InputError(f"zenoh.config_file {path}: cannot load: {err}") from None
-    conf.insert_json5("scouting/multicast/enabled", "false")
     _check_listen(_endpoints(conf, "listen"), allow_non_loopback, f"zenoh.config_file {path}: ")
-    return conf
+    return restrict_session(conf)
 
 
 def session_config(cfg: ZenohConfig, *, allow_non_loopback: bool = False) -> zenoh.Config:
@@ -151,17 +207,31 @@ def session_config(cfg: ZenohConfig, *, allow_non_loopback: bool = False) -> zen
     return zenoh_config(cfg.mode, cfg.listen, cfg.connect, allow_non_loopback=allow_non_loopback)
 
 
-def load_threat_hmac_key(cfg: ZenohConfig, environ: Mapping[str, str]) -> bytes | None:
-    """The threat-report HMAC key of ``[zenoh]`` (at least 16 bytes), or None."""
+def _hmac_key(
+    cfg: ZenohConfig, which: Literal["threat", "command"], environ: Mapping[str, str]
+) -> bytes | None:
+    key_file = cfg.threat_hmac_key_file if which == "threat" else cfg.command_hmac_key_file
+    key_env = cfg.threat_hmac_key_env if which == "threat" else cfg.command_hmac_key_env
     key = load_key(
-        cfg.threat_hmac_key_file,
-        cfg.threat_hmac_key_env,
+        key_file,
+        key_env,
         environ,
-        labels=("zenoh.threat_hmac_key_file", "zenoh.threat_hmac_key_env"),
+        labels=(f"zenoh.{which}_hmac_key_file", f"zenoh.{which}_hmac_key_env"),
         min_bytes=MIN_HMAC_KEY_BYTES,
         exact=False,
+        strict=cfg.strict_key_permissions,
     )
     return None if key is None else key.value
+
+
+def load_threat_hmac_key(cfg: ZenohConfig, environ: Mapping[str, str]) -> bytes | None:
+    """The threat HMAC key of ``[zenoh]`` (at least 16 bytes), or None."""
+    return _hmac_key(cfg, "threat", environ)
+
+
+def load_command_hmac_key(cfg: ZenohConfig, environ: Mapping[str, str]) -> bytes | None:
+    """The command HMAC key of ``[zenoh]`` (at least 16 bytes), or None."""
+    return _hmac_key(cfg, "command", environ)
 
 
 @dataclass(frozen=True)
@@ -171,7 +241,8 @@ class ThreatEvent:
     ``threat_id`` is the key after ``{prefix}/threats/`` (a key with more chunks gives an id with a
     ``/``, which the parser rejects as ``bad_key``). ``received_s`` is on the bus's clock,
     ``received_unix_s`` the Unix time of the same instant. ``attachment`` is the sample's
-    attachment (cut like the payload; a signed DELETE carries its tag there).
+    attachment (cut like the payload; a signed DELETE carries its signature there). ``sender``
+    is the authenticated sender, None when the bus has no threat key.
     """
 
     key: str
@@ -181,14 +252,26 @@ class ThreatEvent:
     received_s: float
     received_unix_s: float
     attachment: bytes = b""
+    sender: str | None = None
 
 
 @dataclass(frozen=True)
 class InboxStats:
-    """Events that never reached a drain: overwritten by a newer one on its key, or dropped."""
+    """Events that never reached a drain: overwritten by a newer one on its key, dropped (a new
+    key beyond its sender's cap, or a failure on Zenoh's thread), or rejected before the inbox
+    (by reason: not authenticated, stale, replayed)."""
 
     coalesced: int
     dropped: int
+    rejected: Mapping[str, int] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class StatusStats:
+    """Status queries answered from the snapshot, and refused by the rate limit."""
+
+    answered: int
+    refused: int
 
 
 class ThreatInbox:
@@ -197,7 +280,9 @@ class ThreatInbox:
     Only the newest event of a key survives until the next drain: that is the key's current
     statement (a PUT then a DELETE drains as the DELETE; a valid then an invalid report as the
     invalid one, which the service rejects while keeping any zone it already holds for that id).
-    Isolation holds while the flooding keys number fewer than ``max_keys``.
+    Each sender (``event.sender``; None is one anonymous sender) may hold at most ``max_keys``
+    pending keys: an event on a new key beyond that is dropped and counted, an event on a pending
+    key always replaces it (the key then counts for its new sender).
     """
 
     def __init__(self, max_keys: int = DEFAULT_MAX_KEYS) -> None:
@@ -206,18 +291,22 @@ class ThreatInbox:
         self._max_keys = max_keys
         self._lock = threading.Lock()
         self._pending: dict[str, ThreatEvent] = {}
+        self._held: dict[str | None, int] = {}
         self._coalesced = 0
         self._dropped = 0
         self._arrived = threading.Event()
 
     def push(self, event: ThreatEvent) -> None:
-        """Keep ``event`` as its key's newest; drop it if the key is new and the inbox is full."""
+        """Keep ``event`` as its key's newest; drop it if the key is new and its sender full."""
         with self._lock:
-            if event.key in self._pending:
+            previous = self._pending.get(event.key)
+            if previous is not None:
                 self._coalesced += 1
-            elif len(self._pending) >= self._max_keys:
+                self._held[previous.sender] -= 1
+            elif self._held.get(event.sender, 0) >= self._max_keys:
                 self._dropped += 1
                 return
+            self._held[event.sender] = self._held.get(event.sender, 0) + 1
             self._pending[event.key] = event
         self._arrived.set()
 
@@ -235,11 +324,12 @@ class ThreatInbox:
         with self._lock:
             events = list(self._pending.values())
             self._pending.clear()
+            self._held.clear()
             self._arrived.clear()
         return events
 
     def stats(self) -> InboxStats:
-        """Totals since the inbox was made."""
+        """Totals since the inbox was made (``rejected`` is the bus's to fill in)."""
         with self._lock:
             return InboxStats(self._coalesced, self._dropped)
 
@@ -267,37 +357,61 @@ def to_json_bytes(value: Mapping[str, Any]) -> bytes:
 class ZenohBus:
     """The service's Zenoh session (a context manager: ``with ZenohBus(...) as bus``).
 
-    ``status_provider`` is called on Zenoh's thread for each ``.../status`` query; it must be
-    thread-safe and quick. ``clock`` (default ``time.monotonic``) stamps received threat events;
-    ``unix_clock`` (default ``time.time``) gives the Unix time of the same instant. The threat
-    HMAC key is read from ``environ`` (default ``os.environ``) when ``cfg`` names a variable.
+    ``status_provider`` (optional) fills the status snapshot when the service has set none for
+    :data:`STATUS_PROVIDER_PERIOD_S`: it is then called on Zenoh's thread, at most that often,
+    and must be thread-safe; a service that calls :meth:`set_status_snapshot` needs none.
+    ``clock`` (default ``time.monotonic``) stamps received threat events and paces the status
+    limit; ``unix_clock`` (default ``time.time``) gives the Unix time of the same instant. The
+    threat HMAC key is read from ``environ`` (default ``os.environ``) when ``cfg`` names a
+    variable. ``max_keys`` is the inbox's cap per sender, ``max_senders`` the senders whose
+    ``seq`` is remembered.
     """
 
     def __init__(
         self,
         cfg: ZenohConfig,
         vehicle_id: str,
-        status_provider: Callable[[], Mapping[str, Any]],
+        status_provider: Callable[[], Mapping[str, Any]] | None = None,
         *,
         clock: Clock = time.monotonic,
         unix_clock: Clock = time.time,
         max_keys: int = DEFAULT_MAX_KEYS,
+        max_senders: int = DEFAULT_MAX_SENDERS,
         allow_non_loopback: bool = False,
         environ: Mapping[str, str] | None = None,
     ) -> None:
         self._conf = session_config(cfg, allow_non_loopback=allow_non_loopback)
-        self.threat_hmac_key = load_threat_hmac_key(cfg, os.environ if environ is None else environ)
-        """The key threat reports must be signed with (None: reports are not authenticated)."""
+        key = load_threat_hmac_key(cfg, os.environ if environ is None else environ)
+        self._threat_auth = None if key is None else Authenticator(key, max_senders=max_senders)
         self.prefix = cfg.prefix
         self.vehicle_key = f"{cfg.prefix}/vehicles/{vehicle_id}"
         self._threats_root = f"{cfg.prefix}/threats/"
-        self._status_provider = status_provider
         self.clock = clock
         self._unix_clock = unix_clock
         self._inbox = ThreatInbox(max_keys)
+        self.rejections = RejectionLog(log, "threat message", clock=clock)
+        """Threat PUTs and DELETEs refused before the inbox, counted and logged at a bounded
+        rate."""
+        self._status_provider = status_provider
+        self._status_lock = threading.Lock()
+        self._status_snapshot: tuple[bytes, float] | None = None
+        self._status_bucket = TokenBucket(STATUS_QUERIES_PER_S, STATUS_BURST)
+        self._status_answered = 0
+        self._status_refused = 0
         self._session: zenoh.Session | None = None
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._entities: list[Any] = []
+
+    @property
+    def authenticates_threats(self) -> bool:
+        """True when a threat key is configured: only signed, fresh, new events reach the inbox."""
+        return self._threat_auth is not None
+
+    @property
+    def threat_hmac_key(self) -> None:
+        """Always None: the bus authenticates before its inbox, so drained events are parsed
+        without a key (kept for callers that pass ``hmac_key=bus.threat_hmac_key``)."""
+        return None
 
     def __enter__(self) -> ZenohBus:
         self.start()
@@ -349,7 +463,8 @@ class ZenohBus:
         return self._session is not None
 
     def _on_threat(self, sample: zenoh.Sample) -> None:
-        """Zenoh's thread: record the raw sample; cheap and never raises (a failure is a drop)."""
+        """Zenoh's thread: authenticate (with a key), then record the raw sample; never raises
+        (a failure is a drop)."""
         try:
             now_s = self.clock()
             now_unix_s = self._unix_clock()
@@ -367,19 +482,65 @@ class ZenohBus:
                 received_unix_s=now_unix_s,
                 attachment=attachment,
             )
+            if self._threat_auth is not None:
+                verdict = self._threat_auth.check(
+                    event.kind,
+                    key,
+                    attachment if deleting else payload,
+                    now_unix_s,
+                    exact_fields=SIGNATURE_FIELDS if deleting else None,
+                )
+                if isinstance(verdict, Rejection):
+                    if deleting and verdict.reason in DECODE_REASONS:  # a DELETE without signature
+                        verdict = Rejection("hmac", f"unsigned removal ({verdict.reason})")
+                    self.rejections.note(verdict, key)
+                    return
+                event = replace(event, sender=verdict.signature.sender)
         except Exception:
             self._inbox.count_drop()
             return
         self._inbox.push(event)
 
+    def set_status_snapshot(self, status: Mapping[str, Any]) -> None:
+        """What ``.../status`` answers from now on (encoded here, on the caller's thread)."""
+        payload = to_json_bytes(status)
+        stamped = (payload, self.clock())
+        with self._status_lock:
+            self._status_snapshot = stamped
+
     def _on_status(self, query: zenoh.Query) -> None:
-        """Zenoh's thread: answer with the provider's JSON, or an error reply if it fails."""
-        try:
-            payload = to_json_bytes(self._status_provider())
-        except Exception as err:
-            query.reply_err(f"status unavailable: {type(err).__name__}: {err}".encode())
+        """Zenoh's thread: the snapshot's bytes, or an error reply (rate limited, none yet)."""
+        now_s = self.clock()
+        with self._status_lock:
+            allowed = self._status_bucket.take(now_s)
+            snapshot = self._status_snapshot
+            if allowed:
+                self._status_answered += 1
+            else:
+                self._status_refused += 1
+        if not allowed:
+            query.reply_err(b"status: rate limited")
             return
-        query.reply(f"{self.vehicle_key}/status", payload, encoding=_JSON)
+        provider = self._status_provider
+        if provider is not None and (
+            snapshot is None or now_s - snapshot[1] >= STATUS_PROVIDER_PERIOD_S
+        ):
+            try:
+                snapshot = (to_json_bytes(provider()), now_s)
+            except Exception as err:
+                query.reply_err(f"status unavailable: {type(err).__name__}: {err}".encode())
+                return
+            with self._status_lock:
+                self._status_snapshot = snapshot
+        if snapshot is None:
+            query.reply_err(b"status: not available yet")
+            return
+        query.reply(f"{self.vehicle_key}/status", snapshot[0], encoding=_JSON)
+
+    def status_stats(self) -> StatusStats:
+        """Status queries answered and refused so far."""
+        with self._status_lock:
+            return StatusStats(self._status_answered, self._status_refused)
 
     def wait_for_threats(self, timeout_s: float) -> bool:
         """Sleep until a threat event arrives (True) or ``timeout_s`` passes (False): a caller
@@ -387,12 +548,14 @@ class ZenohBus:
         return self._inbox.wait(timeout_s)
 
     def drain_threat_events(self) -> list[ThreatEvent]:
-        """Every threat event received since the last drain (newest per key)."""
+        """Every threat event received (and authenticated) since the last drain, newest per
+        key."""
         return self._inbox.drain()
 
     def inbox_stats(self) -> InboxStats:
-        """Threat events coalesced or dropped by the inbox so far."""
-        return self._inbox.stats()
+        """Threat events coalesced, dropped or rejected before the inbox so far."""
+        stats = self._inbox.stats()
+        return replace(stats, rejected=self.rejections.counts())
 
     def _publish(self, name: str, value: Mapping[str, Any]) -> None:
         if self._session is None:
@@ -442,7 +605,7 @@ def _send_threat(
     except zenoh.ZError as err:
         raise InputError(f"zenoh: cannot open session: {err}") from None
     with session:
-        publisher = session.declare_publisher(f"{cfg.prefix}/threats/{threat_id}", encoding=_JSON)
+        publisher = session.declare_publisher(threat_key(cfg, threat_id), encoding=_JSON)
         matched = threading.Event()
         publisher.declare_matching_listener(
             lambda status: matched.set() if status.matching else None
@@ -457,6 +620,40 @@ def _send_threat(
     return is_matched
 
 
+def threat_key(cfg: ZenohConfig, threat_id: str) -> str:
+    """The full key expression of a threat: ``{prefix}/threats/{threat_id}``."""
+    return f"{cfg.prefix}/threats/{threat_id}"
+
+
+def signer(
+    cfg: ZenohConfig,
+    key: bytes,
+    environ: Mapping[str, str],
+    seq_source: Callable[[], int] | None = None,
+    unix_clock: Clock = time.time,
+) -> Callable[[Mapping[str, Any], Operation, str], dict[str, Any]]:
+    """``sign(message, operation, key_expr)`` for this host: ``[zenoh] sender`` (default
+    ``user@host``), ``seq`` from ``seq_source`` (default the :class:`SeqFile` of ``[zenoh]
+    seq_file``), stamped by ``unix_clock``. The ``command`` CLI signs with this too."""
+    sender = cfg.sender or default_sender()
+    if seq_source is None:
+        seq_source = SeqFile(cfg.seq_file or default_seq_file(environ), unix_clock).next
+    source = seq_source
+
+    def sign(message: Mapping[str, Any], operation: Operation, key_expr: str) -> dict[str, Any]:
+        return sign_for_sending(
+            message,
+            operation=operation,
+            key_expr=key_expr,
+            key=key,
+            sender=sender,
+            seq_source=source,
+            unix_clock=unix_clock,
+        )
+
+    return sign
+
+
 def publish_threat(
     cfg: ZenohConfig,
     threat_id: str,
@@ -468,24 +665,28 @@ def publish_threat(
     match_timeout_s: float = 2.0,
     environ: Mapping[str, str] | None = None,
     unix_clock: Clock = time.time,
+    seq_source: Callable[[], int] | None = None,
 ) -> bool:
     """PUT a threat report on ``{prefix}/threats/{threat_id}`` (``mission-service threat add``).
 
     The report is checked first (id, finite numbers, ``0 < radius_m <= max_radius_m``,
     ``ttl_s > 0``; the terrain check is the service's) and :class:`InputError` names the problem.
     Without a stamp, ``ttl_s`` counts from the service's receipt. With a threat HMAC key in
-    ``cfg`` (its variable read from ``environ``, default ``os.environ``) the report gets
-    ``stamp = unix_clock()`` and is signed. Returns whether a subscriber matched within
-    ``match_timeout_s``.
+    ``cfg`` (its variable read from ``environ``, default ``os.environ``) the report is signed
+    (:func:`signer`: ``stamp = unix_clock()``, the next ``seq``). Returns whether a subscriber
+    matched within ``match_timeout_s``.
     """
     report = ThreatReport(id=threat_id, x=x, y=y, radius_m=radius_m, ttl_s=ttl_s)
     problem = check_report(report, threat_id, cfg.max_radius_m)
     if problem is not None:
         raise InputError(f"threat {threat_id!r}: {problem.reason}: {problem.detail}")
-    key = load_threat_hmac_key(cfg, os.environ if environ is None else environ)
+    env = os.environ if environ is None else environ
+    key = load_threat_hmac_key(cfg, env)
     body = report.model_dump(exclude_none=True)
     if key is not None:
-        body = sign({**body, "stamp": unix_clock()}, key)
+        body = signer(cfg, key, env, seq_source, unix_clock)(
+            body, "put", threat_key(cfg, threat_id)
+        )
     return _send_threat(cfg, threat_id, to_json_bytes(body), match_timeout_s)
 
 
@@ -496,17 +697,20 @@ def remove_threat(
     match_timeout_s: float = 2.0,
     environ: Mapping[str, str] | None = None,
     unix_clock: Clock = time.time,
+    seq_source: Callable[[], int] | None = None,
 ) -> bool:
     """DELETE ``{prefix}/threats/{threat_id}`` (``mission-service threat remove``); see above.
 
-    With a threat HMAC key the DELETE carries the signed ``{"delete", "stamp", "hmac"}``.
+    With a threat HMAC key the DELETE carries the signed ``{"sender", "seq", "stamp", "hmac"}``.
     """
     report = ThreatReport(id=threat_id, x=0.0, y=0.0)
     problem = check_report(report, threat_id, cfg.max_radius_m)
     if problem is not None:
         raise InputError(f"threat {threat_id!r}: {problem.reason}: {problem.detail}")
-    key = load_threat_hmac_key(cfg, os.environ if environ is None else environ)
+    env = os.environ if environ is None else environ
+    key = load_threat_hmac_key(cfg, env)
     attachment = None
     if key is not None:
-        attachment = to_json_bytes(sign({"delete": threat_id, "stamp": unix_clock()}, key))
+        sign = signer(cfg, key, env, seq_source, unix_clock)
+        attachment = to_json_bytes(sign({}, "delete", threat_key(cfg, threat_id)))
     return _send_threat(cfg, threat_id, None, match_timeout_s, attachment)

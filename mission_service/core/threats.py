@@ -2,8 +2,9 @@
 
 Section 6.3: when a threat is detected, the area around it becomes a no-fly zone (its nodes cost
 infinity) and the path is re-planned from the current point. A report (INTERFACE.md "Zenoh") is
-the JSON object ``{"id", "x", "y", "radius_m" = 10, "stamp"?, "ttl_s"?}`` put on
-``{prefix}/threats/{threat_id}``; the disk ``(x, y, radius_m)`` is the zone.
+the JSON object ``{"id", "x", "y", "radius_m" = 10, "stamp"?, "ttl_s"?}`` (plus the signature
+fields ``"sender"``, ``"seq"``, ``"hmac"`` when signed) put on ``{prefix}/threats/{threat_id}``;
+the disk ``(x, y, radius_m)`` is the zone.
 
 Validity of a report (the first failing rule names the rejection ``reason``):
 
@@ -13,7 +14,8 @@ Validity of a report (the first failing rule names the rejection ``reason``):
 * ``schema``: a missing or unknown field, or a field of the wrong type. Unknown fields are
   *rejected*, not tolerated: a typo such as ``"radius"`` for ``"radius_m"`` would otherwise silently
   fall back to the 10 m default. Numbers are JSON numbers (integers allowed), never booleans or
-  strings.
+  strings. ``sender``, ``seq`` and ``hmac``, when present, have their signed forms
+  (:mod:`mission_service.core.signed`).
 * ``bad_key``: the key's threat id is not 1 to 64 of letters, digits, ``-``, ``_``, ``.``;
   ``id_mismatch``: the report's ``id`` differs from it.
 * ``non_finite``: a number is NaN or infinite (``1e999`` decodes to infinity).
@@ -29,34 +31,55 @@ time, so the caller also passes ``received_unix_s``, the Unix time of the same i
 * with ``stamp``: ``expires_s = received_s + (stamp + ttl_s - received_unix_s)``;
 * without: ``expires_s = received_s + ttl_s``; without ``ttl_s`` the zone never expires.
 
-Authentication (``hmac_key`` set, ``[zenoh] threat_hmac_key_file`` / ``_env``): a report must
-carry ``"hmac": "<64 hex digits>"`` = ``HMAC-SHA256(key, canonical_payload(report))``, where the
-canonical payload is the decoded JSON object *without* its ``hmac`` field, re-encoded as
-``json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=True, allow_nan=False)``
-in ASCII (so ``{"id":"t1","radius_m":5,"stamp":1700000000.5,"x":1.5,"y":2}``: keys sorted, no
-spaces, integers as integers, floats as Python's shortest round-trip ``repr``). It must also
-carry a ``stamp`` within :data:`MAX_STAMP_SKEW_S` of the receipt (a replay window). Failures are
-rejected with reason ``hmac`` (missing, malformed or wrong tag, no stamp) or ``stale``; the tags
-are compared in constant time, before any other rule. Without a key an ``hmac`` field is ignored.
-A DELETE is authenticated the same way by its attachment, the JSON object
-``{"delete": threat_id, "stamp": unix_s, "hmac": tag}`` (:func:`check_removal`).
+Authentication (:mod:`mission_service.core.signed`; ``[zenoh] threat_hmac_key_file`` / ``_env``):
+a signed report carries ``sender``, ``seq``, ``stamp`` and ``hmac`` over the PUT on its full key
+``{prefix}/threats/{threat_id}``, a signed DELETE the object ``{"sender", "seq", "stamp",
+"hmac"}`` as its attachment. The bus (:class:`~mission_service.adapters.zenoh_bus.ZenohBus`)
+checks the tag, the stamp and the sender's ``seq`` on Zenoh's thread, *before* its inbox, so
+events drained from it are authenticated already and are parsed here without a key. With
+``hmac_key`` (and the event's ``key_expr``), :func:`parse_threat` and :func:`check_removal` check
+the tag and the stamp themselves (reasons ``hmac``, ``stale``) but, being stateless, not replays.
+Without a key the signature fields are accepted and ignored: then anyone on the bus can add and
+remove zones.
 """
 
 from __future__ import annotations
 
-import hashlib
-import hmac
-import json
 import math
 import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from mission_service.core.signed import (
+    MAX_SEQ,
+    SIGNATURE_FIELDS,
+    Rejection,
+    Signature,
+    check_signature,
+    decode_object,
+)
+
+__all__ = [
+    "DEFAULT_MAX_RADIUS_M",
+    "MAX_ACTIVE_THREATS",
+    "MAX_PAYLOAD_BYTES",
+    "Extent",
+    "Rejection",
+    "Threat",
+    "ThreatBook",
+    "ThreatCounters",
+    "ThreatReport",
+    "check_removal",
+    "check_report",
+    "disk_touches_rectangle",
+    "parse_threat",
+]
 
 MAX_PAYLOAD_BYTES = 4096
-"""Largest report payload decoded; a real report is under 200 bytes."""
+"""Largest report payload (or DELETE attachment) decoded; a real report is under 300 bytes."""
 
 MAX_ACTIVE_THREATS = 256
 """Default cap on the active zones of a :class:`ThreatBook`."""
@@ -66,14 +89,6 @@ DEFAULT_MAX_RADIUS_M = 100.0
 
 THREAT_ID_RE = re.compile(r"[A-Za-z0-9_.\-]{1,64}")
 """A threat id (the key's last chunk), matched with ``fullmatch``."""
-
-HMAC_FIELD = "hmac"
-"""The field of a signed report (or removal) that holds its tag."""
-
-MAX_STAMP_SKEW_S = 60.0
-"""A signed report's ``stamp`` may differ from the receipt's Unix time by at most this."""
-
-_TAG_RE = re.compile(r"[0-9a-fA-F]{64}")
 
 Extent = tuple[float, float, float, float]
 """The terrain rectangle ``(xmin, xmax, ymin, ymax)``, world metres."""
@@ -90,6 +105,9 @@ class ThreatReport(BaseModel):
     radius_m: float = 10.0
     stamp: float | None = None
     ttl_s: float | None = None
+    sender: str | None = Field(default=None, pattern=r"^[A-Za-z0-9_.@\-]{1,64}$")
+    seq: int | None = Field(default=None, ge=1, le=MAX_SEQ)
+    hmac: str | None = Field(default=None, pattern=r"^[0-9a-fA-F]{64}$")
 
 
 @dataclass(frozen=True)
@@ -106,14 +124,6 @@ class Threat:
     def same_zone(self, other: Threat) -> bool:
         """True when both describe the same disk (the planner's view: no replan needed)."""
         return (self.x_m, self.y_m, self.radius_m) == (other.x_m, other.y_m, other.radius_m)
-
-
-@dataclass(frozen=True)
-class Rejection:
-    """Why a report was not accepted: one of the reasons in the module docstring."""
-
-    reason: str
-    detail: str = ""
 
 
 def check_report(report: ThreatReport, key_threat_id: str, max_radius_m: float) -> Rejection | None:
@@ -140,74 +150,22 @@ def disk_touches_rectangle(x_m: float, y_m: float, radius_m: float, extent: Exte
     return math.hypot(dx, dy) <= radius_m
 
 
-def _reject_duplicates(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for key, value in pairs:
-        if key in out:
-            raise _DuplicateKeyError(key)
-        out[key] = value
-    return out
-
-
-class _DuplicateKeyError(ValueError):
-    pass
-
-
-def _decode(payload: bytes) -> dict[str, Any] | Rejection:
-    if len(payload) > MAX_PAYLOAD_BYTES:
-        return Rejection("too_large", f"{len(payload)} bytes > {MAX_PAYLOAD_BYTES}")
-    try:
-        text = payload.decode("utf-8")
-    except UnicodeDecodeError:
-        return Rejection("not_utf8", "payload is not UTF-8")
-    try:
-        data = json.loads(text, object_pairs_hook=_reject_duplicates)
-    except _DuplicateKeyError as err:
-        return Rejection("duplicate_key", f"field {str(err)[:80]!r} appears twice")
-    except (ValueError, RecursionError):
-        return Rejection("not_json", "payload is not JSON")
-    if not isinstance(data, dict):
-        return Rejection("not_object", f"payload is a JSON {type(data).__name__}, not an object")
-    return data
-
-
-def canonical_payload(obj: Mapping[str, Any]) -> bytes:
-    """The signed bytes: ``obj`` without ``hmac``, ``json.dumps(sort_keys=True,
-    separators=(",", ":"), ensure_ascii=True, allow_nan=False)`` in ASCII.
-
-    Raises ValueError for a NaN or infinite number (never signed).
-    """
-    body = {k: v for k, v in obj.items() if k != HMAC_FIELD}
-    text = json.dumps(
-        body, sort_keys=True, separators=(",", ":"), ensure_ascii=True, allow_nan=False
+def _signed_by(
+    message: Mapping[str, Any],
+    operation: Literal["put", "delete"],
+    key_expr: str | None,
+    hmac_key: bytes,
+    received_unix_s: float,
+) -> Signature | Rejection:
+    if key_expr is None:
+        raise ValueError("checking a signature needs the message's full key expression")
+    return check_signature(
+        message,
+        operation=operation,
+        key_expr=key_expr,
+        key=hmac_key,
+        received_unix_s=received_unix_s,
     )
-    return text.encode("ascii")
-
-
-def sign(obj: Mapping[str, Any], key: bytes) -> dict[str, Any]:
-    """``obj`` with ``hmac = HMAC-SHA256(key, canonical_payload(obj))`` (hex) added."""
-    tag = hmac.new(key, canonical_payload(obj), hashlib.sha256).hexdigest()
-    return {**obj, HMAC_FIELD: tag}
-
-
-def _verify(obj: Mapping[str, Any], key: bytes, received_unix_s: float) -> Rejection | None:
-    """The tag (constant-time compare), then the stamp's freshness."""
-    tag = obj.get(HMAC_FIELD)
-    if not isinstance(tag, str) or _TAG_RE.fullmatch(tag) is None:
-        return Rejection("hmac", "missing or malformed hmac")
-    try:
-        expected = hmac.new(key, canonical_payload(obj), hashlib.sha256).hexdigest()
-    except (ValueError, TypeError):
-        return Rejection("hmac", "payload cannot be canonicalised")
-    if not hmac.compare_digest(expected, tag.lower()):
-        return Rejection("hmac", "hmac does not verify")
-    stamp = obj.get("stamp")
-    if isinstance(stamp, bool) or not isinstance(stamp, int | float):
-        return Rejection("hmac", "a signed report needs a numeric stamp")
-    skew_s = received_unix_s - stamp
-    if not abs(skew_s) <= MAX_STAMP_SKEW_S:
-        return Rejection("stale", f"stamp is {skew_s:.1f} s from the receipt time")
-    return None
 
 
 def check_removal(
@@ -216,23 +174,24 @@ def check_removal(
     *,
     received_unix_s: float,
     hmac_key: bytes | None = None,
+    key_expr: str | None = None,
 ) -> Rejection | None:
-    """None when a DELETE of ``key_threat_id`` may lift the zone; never raises.
+    """None when a DELETE of ``key_threat_id`` may lift the zone; never raises for any bytes.
 
-    Without a key every DELETE may. With one, the attachment must be the signed object
-    ``{"delete": key_threat_id, "stamp": unix_s, "hmac": tag}`` (module docstring).
+    Without a key every DELETE may. With one, the attachment must be the object
+    ``{"sender", "seq", "stamp", "hmac"}`` signed for ``delete`` on ``key_expr`` (the full key;
+    ValueError when it is not given), stamped within the window (no replay check: that is the
+    bus's, see the module docstring).
     """
     if hmac_key is None:
         return None
-    decoded = _decode(bytes(attachment))
+    decoded = decode_object(bytes(attachment), MAX_PAYLOAD_BYTES)
     if isinstance(decoded, Rejection):
         return Rejection("hmac", f"unsigned removal ({decoded.reason})")
-    problem = _verify(decoded, hmac_key, received_unix_s)
-    if problem is not None:
-        return problem
-    if decoded.get("delete") != key_threat_id or set(decoded) != {"delete", "stamp", HMAC_FIELD}:
-        return Rejection("schema", "a removal is {delete, stamp, hmac} naming its key")
-    return None
+    if set(decoded) != SIGNATURE_FIELDS:
+        return Rejection("schema", "a removal's attachment is {sender, seq, stamp, hmac}")
+    signed = _signed_by(decoded, "delete", key_expr, hmac_key, received_unix_s)
+    return signed if isinstance(signed, Rejection) else None
 
 
 def parse_threat(
@@ -244,20 +203,21 @@ def parse_threat(
     extent: Extent,
     max_radius_m: float = DEFAULT_MAX_RADIUS_M,
     hmac_key: bytes | None = None,
+    key_expr: str | None = None,
 ) -> Threat | Rejection:
     """Decode and validate one report; never raises, whatever the bytes.
 
     ``key_threat_id`` is the key after ``{prefix}/threats/``; the rules, reasons and the expiry
-    formula are in the module docstring; with ``hmac_key`` the report must be signed.
+    formula are in the module docstring. With ``hmac_key`` the report must be signed for ``put``
+    on ``key_expr`` (the full key; ValueError when it is not given), checked before any other rule.
     """
-    decoded = _decode(bytes(payload))
+    decoded = decode_object(bytes(payload), MAX_PAYLOAD_BYTES)
     if isinstance(decoded, Rejection):
         return decoded
     if hmac_key is not None:
-        problem = _verify(decoded, hmac_key, received_unix_s)
-        if problem is not None:
-            return problem
-    decoded.pop(HMAC_FIELD, None)
+        signed = _signed_by(decoded, "put", key_expr, hmac_key, received_unix_s)
+        if isinstance(signed, Rejection):
+            return signed
     try:
         report = ThreatReport.model_validate(decoded)
     except ValidationError as err:
@@ -310,8 +270,13 @@ class ThreatBook:
 
     At most ``max_active`` zones are active; a *new* id beyond the cap is refused and counted
     (reason ``cap``) rather than evicting an older zone: eviction would let a flood of reports
-    lift a real zone. A re-report of an active id replaces it (its expiry is refreshed); it is a
-    change only when the disk differs, so an identical re-report triggers no replan.
+    lift a real zone. The cap is one for all senders: without a threat key anyone on the bus can
+    fill it with tiny zones (and lift any zone), so that real reports are refused until those
+    are removed or expire; with a key only its holders can, and they are trusted alike (the key
+    is shared, so ``sender`` tells honest holders apart but proves nothing among them).
+
+    A re-report of an active id replaces it (its expiry is refreshed); it is a change only when
+    the disk differs, so an identical re-report triggers no replan.
     """
 
     max_active: int = MAX_ACTIVE_THREATS

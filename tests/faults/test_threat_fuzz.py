@@ -1,10 +1,9 @@
 """Bad threat reports: property tests (hypothesis), a 10,000-payload fuzz run through
-``parse_threat`` and a ThreatBook, HMAC authentication, and a flood through a real Zenoh bus."""
+``parse_threat`` and a ThreatBook, signed reports (core.signed), and floods through a real Zenoh
+bus: unsigned reports on other keys, and unsigned reports on the very key of a signed one."""
 
 from __future__ import annotations
 
-import hashlib
-import hmac
 import json
 import math
 import socket
@@ -20,14 +19,8 @@ from hypothesis import strategies as st
 
 from mission_service.adapters.zenoh_bus import ZenohBus, zenoh_config
 from mission_service.config import ZenohConfig
-from mission_service.core.threats import (
-    Rejection,
-    Threat,
-    ThreatBook,
-    canonical_payload,
-    parse_threat,
-    sign,
-)
+from mission_service.core.signed import sign_message
+from mission_service.core.threats import Rejection, Threat, ThreatBook, parse_threat
 from mission_service.demo import free_port
 
 EXTENT = (0.0, 490.0, 0.0, 490.0)
@@ -44,7 +37,15 @@ def _parse(tid: str, payload: bytes, hmac_key: bytes | None = None) -> Threat | 
         extent=EXTENT,
         max_radius_m=100.0,
         hmac_key=hmac_key,
+        key_expr=f"fleet/threats/{tid}",
     )
+
+
+def _sign(body: dict[str, Any], tid: str = "t1", seq: int = 1, **kw: Any) -> dict[str, Any]:
+    fields = {"sender": "op", "seq": seq, "stamp": NOW_UNIX, **kw}
+    key_expr = fields.pop("key_expr", f"fleet/threats/{tid}")
+    key = fields.pop("key", KEY)
+    return sign_message(body, operation="put", key_expr=key_expr, key=key, **fields)
 
 
 def _distance_to_extent(x: float, y: float) -> float:
@@ -105,14 +106,13 @@ def test_reports_of_random_types_and_values_obey_the_rules(report: dict[str, Any
     st.floats(-1e3, 1e3),
     st.floats(-1e3, 1e3),
     st.floats(0.01, 100.0),
-    st.permutations(["id", "x", "y", "radius_m", "stamp"]),
+    st.permutations(["id", "x", "y", "radius_m", "stamp", "sender", "seq"]),
 )
 @settings(max_examples=200)
 def test_signed_reports_verify_in_any_key_order_and_spacing(
     x: float, y: float, r: float, order: list[str]
 ) -> None:
-    body = {"id": "t1", "x": x, "y": y, "radius_m": r, "stamp": NOW_UNIX}
-    signed = sign(body, KEY)
+    signed = _sign({"id": "t1", "x": x, "y": y, "radius_m": r})
     shuffled = {k: signed[k] for k in [*order, "hmac"]}
     payload = json.dumps(shuffled, indent=2).encode()  # spacing and order are not signed
     result = _parse("t1", payload, KEY)
@@ -122,19 +122,28 @@ def test_signed_reports_verify_in_any_key_order_and_spacing(
         assert isinstance(result, Rejection) and result.reason == "off_terrain"
 
 
-@given(st.sampled_from(["x", "y", "radius_m", "stamp", "id"]), st.floats(0.001, 5.0))
+@given(
+    st.sampled_from(["x", "y", "radius_m", "stamp", "id", "seq", "sender"]), st.floats(0.001, 5.0)
+)
 def test_any_tampered_field_fails_the_hmac(field: str, delta: float) -> None:
-    signed = sign({"id": "t1", "x": 10.0, "y": 10.0, "radius_m": 5.0, "stamp": NOW_UNIX}, KEY)
-    signed[field] = "t2" if field == "id" else signed[field] + delta
+    signed = _sign({"id": "t1", "x": 10.0, "y": 10.0, "radius_m": 5.0})
+    if field in ("id", "sender"):
+        signed[field] += "2"
+    elif field == "seq":
+        signed[field] += 1
+    else:
+        signed[field] += delta
     result = _parse(str(signed["id"]), json.dumps(signed).encode(), KEY)
     assert isinstance(result, Rejection) and result.reason == "hmac"
 
 
-def test_canonical_form_and_tag_match_the_documented_bytes() -> None:
-    report = {"y": 2, "x": 1.5, "stamp": 1700000000.5, "radius_m": 5, "id": "t1", "hmac": "ab"}
-    expected = b'{"id":"t1","radius_m":5,"stamp":1700000000.5,"x":1.5,"y":2}'
-    assert canonical_payload(report) == expected
-    assert sign(report, KEY)["hmac"] == hmac.new(KEY, expected, hashlib.sha256).hexdigest()
+@pytest.mark.parametrize(
+    "key_expr", ["fleet/threats/t2", "other/threats/t1", "fleet/threats/t1/x", "fleet/threats"]
+)
+def test_a_report_signed_for_another_key_fails_the_hmac(key_expr: str) -> None:
+    signed = _sign({"id": "t1", "x": 10.0, "y": 10.0}, key_expr=key_expr)
+    result = _parse("t1", json.dumps(signed).encode(), KEY)
+    assert isinstance(result, Rejection) and result.reason == "hmac"
 
 
 @pytest.mark.parametrize(
@@ -144,31 +153,45 @@ def test_canonical_form_and_tag_match_the_documented_bytes() -> None:
         (lambda r: r.update(hmac="zz" * 32), "hmac"),
         (lambda r: r.update(hmac=r["hmac"][:-2]), "hmac"),
         (lambda r: r.update(hmac=17), "hmac"),
+        (lambda r: r.pop("sender"), "hmac"),
+        (lambda r: r.pop("seq"), "hmac"),
+        (lambda r: r.update(seq=1.0), "hmac"),
+        (lambda r: r.update(seq=True), "hmac"),
+        (lambda r: r.update(seq=0), "hmac"),
+        (lambda r: r.update(seq=2**53), "hmac"),
+        (lambda r: r.update(sender="a b"), "hmac"),
+        (lambda r: r.update(stamp="1700000000"), "hmac"),
     ],
 )
-def test_missing_or_malformed_tags_are_rejected(mutate: Any, reason: str) -> None:
-    signed = sign({"id": "t1", "x": 10.0, "y": 10.0, "stamp": NOW_UNIX}, KEY)
+def test_missing_or_malformed_signature_fields_are_rejected(mutate: Any, reason: str) -> None:
+    signed = _sign({"id": "t1", "x": 10.0, "y": 10.0})
     mutate(signed)
     result = _parse("t1", json.dumps(signed).encode(), KEY)
     assert isinstance(result, Rejection) and result.reason == reason
 
 
-def test_wrong_key_unsigned_stampless_and_stale_reports_are_rejected() -> None:
+def test_wrong_key_unsigned_and_stale_reports_are_rejected() -> None:
     body = {"id": "t1", "x": 10.0, "y": 10.0, "stamp": NOW_UNIX}
     cases = [
-        (sign(body, b"w" * 32), "hmac"),
+        (_sign(body, key=b"w" * 32), "hmac"),
         (body, "hmac"),
-        (sign({"id": "t1", "x": 10.0, "y": 10.0}, KEY), "hmac"),
-        (sign({**body, "stamp": NOW_UNIX - 61.0}, KEY), "stale"),
-        (sign({**body, "stamp": NOW_UNIX + 61.0}, KEY), "stale"),
+        (_sign(body, stamp=NOW_UNIX - 61.0), "stale"),
+        (_sign(body, stamp=NOW_UNIX + 61.0), "stale"),
     ]
     for report, reason in cases:
         result = _parse("t1", json.dumps(report).encode(), KEY)
         assert isinstance(result, Rejection) and result.reason == reason, report
-    fresh = _parse("t1", json.dumps(sign({**body, "stamp": NOW_UNIX - 59.0}, KEY)).encode(), KEY)
+    fresh = _parse("t1", json.dumps(_sign(body, stamp=NOW_UNIX - 59.0)).encode(), KEY)
     assert isinstance(fresh, Threat)
-    ignored = _parse("t1", json.dumps(sign(body, KEY)).encode())  # no key: the tag is ignored
+    ignored = _parse("t1", json.dumps(_sign(body)).encode())  # no key: the fields are ignored
     assert isinstance(ignored, Threat)
+
+
+def test_checking_a_signature_needs_the_key_expression() -> None:
+    payload = json.dumps(_sign({"id": "t1", "x": 10.0, "y": 10.0})).encode()
+    with pytest.raises(ValueError, match="key expression"):
+        parse_threat("t1", payload, received_s=0.0, received_unix_s=NOW_UNIX, extent=EXTENT,
+                     hmac_key=KEY)  # fmt: skip
 
 
 # --- the fuzz run -------------------------------------------------------------------------------
