@@ -1,4 +1,6 @@
-"""MAVLink 2 signing over real UDP on 127.0.0.1: the service's endpoint and the SITL stub.
+"""MAVLink 2 signing over real UDP on 127.0.0.1: the service's endpoint and the SITL stub; and
+the key files (hex, raw, environment; permissions open to group or others warned about or,
+with ``strict_key_permissions``, refused).
 
 The peer side of each test signs (or not) with plain pymavlink, whose ``pack`` computes the
 signature independently of our code: ``SHA-256(key + frame)[:6]`` with a 48-bit timestamp.
@@ -7,6 +9,7 @@ signature independently of our code: ``SHA-256(key + frame)[:6]`` with a 48-bit 
 from __future__ import annotations
 
 import hashlib
+import logging
 import select
 import socket
 import subprocess
@@ -21,7 +24,8 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from mission_service.adapters.mavlink_udp import UdpMavlink
 from mission_service.adapters.signing import load_key, signing_timestamp
-from mission_service.config import MavlinkConfig
+from mission_service.adapters.zenoh_bus import load_command_hmac_key, load_threat_hmac_key
+from mission_service.config import MavlinkConfig, ZenohConfig
 from mission_service.errors import InputError
 from sitl_stub.autopilot import Autopilot, AutopilotConfig
 from sitl_stub.dynamics import QuadState, Simulator
@@ -347,3 +351,47 @@ def test_signing_timestamp_counts_10us_since_2015() -> None:
     assert signing_timestamp(1420070400.0) == 0
     assert signing_timestamp(1420070401.5) == 150_000
     assert signing_timestamp(0.0) == 0  # clocks before 2015 do not go negative
+
+
+@pytest.mark.parametrize("mode", [0o640, 0o604, 0o620, 0o602, 0o666])
+def test_a_key_file_open_to_group_or_others_is_warned_about_or_refused(
+    tmp_path: Path, mode: int, caplog: pytest.LogCaptureFixture
+) -> None:
+    path = tmp_path / "open.key"
+    path.write_text(KEY_HEX)
+    path.chmod(mode)
+    with caplog.at_level(logging.WARNING, logger="mission_service.adapters.signing"):
+        assert _load(path, None, {}) == KEY  # by default: loaded, with a warning naming it
+    assert [r.getMessage() for r in caplog.records if str(path) in r.getMessage()]
+    assert all(KEY_HEX[4:20] not in r.getMessage() for r in caplog.records)
+    with pytest.raises(InputError, match=rf"{path.name}.*group or others.*{mode:04o}"):
+        load_key(path, None, {}, labels=("f", "e"), min_bytes=32, exact=True, strict=True)
+    link = tmp_path / "link.key"
+    link.symlink_to(path)  # the mode that counts is the file's, not the link's
+    with pytest.raises(InputError, match="group or others"):
+        load_key(link, None, {}, labels=("f", "e"), min_bytes=32, exact=True, strict=True)
+
+
+def test_a_private_key_file_loads_silently_even_when_strict(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    path = tmp_path / "private.key"
+    path.write_text(KEY_HEX)
+    path.chmod(0o600)
+    with caplog.at_level(logging.WARNING):
+        key = load_key(path, None, {}, labels=("f", "e"), min_bytes=32, exact=True, strict=True)
+    assert key is not None and key.value == KEY
+    assert not caplog.records
+
+
+def test_zenoh_hmac_keys_follow_strict_key_permissions(tmp_path: Path) -> None:
+    path = tmp_path / "threat.key"
+    path.write_text("5e" * 32)
+    path.chmod(0o644)
+    lax = ZenohConfig(threat_hmac_key_file=path, command_hmac_key_file=path)
+    assert load_threat_hmac_key(lax, {}) == load_command_hmac_key(lax, {}) == bytes([0x5E] * 32)
+    strict = lax.model_copy(update={"strict_key_permissions": True})
+    with pytest.raises(InputError, match=r"zenoh\.threat_hmac_key_file .*threat\.key"):
+        load_threat_hmac_key(strict, {})
+    with pytest.raises(InputError, match=r"zenoh\.command_hmac_key_file .*threat\.key"):
+        load_command_hmac_key(strict, {})

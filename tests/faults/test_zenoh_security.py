@@ -168,6 +168,34 @@ def test_key_outside_the_allowed_expression_does_not_arrive(pki: Pki, secure_bus
     assert not any("t4" in i for i in ids())
 
 
+def test_only_the_operator_may_query_a_vehicles_command(pki: Pki) -> None:
+    vehicle_conf = config_from_file(pki.config("cmd-vehicle", "vehicle", USERS["vehicle"]))
+    asked: list[str] = []
+
+    def answer(query: zenoh.Query) -> None:
+        asked.append(str(query.key_expr))
+        query.reply(query.key_expr, b'{"accepted": true}')
+
+    with zenoh.open(vehicle_conf) as vehicle:
+        vehicle.declare_queryable("fleet/vehicles/uav1/command", answer)
+        vehicle.declare_queryable("fleet/vehicles/uav1/status", answer)
+        for user, may_command in (("operator", True), ("observer", False)):
+            conf = zenoh.Config.from_file(
+                str(pki.config(f"cmd-{user}", user, USERS[user], acl=False))
+            )
+            conf.insert_json5("listen/endpoints", "[]")
+            conf.insert_json5("connect/endpoints", json.dumps([f"tls/127.0.0.1:{pki.port}"]))
+            with zenoh.open(conf) as session:
+
+                def status_answered(s: zenoh.Session = session) -> bool:  # both may read status
+                    return any(r.ok for r in s.get("fleet/vehicles/uav1/status", timeout=1.0))
+
+                assert wait_for(status_answered)
+                replies = list(session.get("fleet/vehicles/uav1/command", timeout=1.0))
+                assert bool([r for r in replies if r.ok]) == may_command, user
+    assert asked.count("fleet/vehicles/uav1/command") == 1  # the observer's never arrived
+
+
 def test_config_file_listening_beyond_loopback_is_refused(pki: Pki) -> None:
     wide = pki.config("wide", "vehicle", USERS["vehicle"], listen="tls/0.0.0.0:7448")
     with pytest.raises(InputError, match=r"not loopback.*allow_non_loopback"):

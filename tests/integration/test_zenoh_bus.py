@@ -1,4 +1,6 @@
-"""The Zenoh bus against real Zenoh sessions: peer mode, multicast scouting off, loopback TCP."""
+"""The Zenoh bus against real Zenoh sessions: peer mode, multicast and gossip scouting off,
+loopback TCP, 1 MiB messages, the inbox's per-sender caps and the rate-limited status snapshot;
+each limit shown against a control session with Zenoh's own defaults."""
 
 from __future__ import annotations
 
@@ -8,6 +10,7 @@ import socket
 import threading
 import time
 from collections.abc import Iterator, Mapping
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -16,9 +19,14 @@ import pytest
 import zenoh
 
 from mission_service.adapters.zenoh_bus import (
+    MAX_MESSAGE_BYTES,
+    STATUS_BURST,
+    STATUS_PROVIDER_PERIOD_S,
+    STATUS_QUERIES_PER_S,
     ThreatEvent,
     ThreatInbox,
     ZenohBus,
+    config_from_file,
     is_loopback_endpoint,
     publish_threat,
     remove_threat,
@@ -93,6 +101,30 @@ def test_config_is_peer_without_multicast_and_listens_on_loopback() -> None:
     assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7998"]
     default = zenoh_config()
     assert json.loads(default.get_json("listen/endpoints")) == ["tcp/127.0.0.1:0"]
+    _assert_restricted(conf)
+
+
+def _assert_restricted(conf: zenoh.Config) -> None:
+    gossip = json.loads(conf.get_json("scouting/gossip"))
+    assert (gossip["enabled"], gossip["multihop"], gossip["autoconnect"]) == (False, False, [])
+    assert json.loads(conf.get_json("transport/link/rx/max_message_size")) == MAX_MESSAGE_BYTES
+
+
+def test_config_files_get_gossip_off_and_the_message_limit(tmp_path: Path) -> None:
+    path = tmp_path / "loose.json5"
+    path.write_text(
+        '{ mode: "peer", listen: { endpoints: ["tcp/127.0.0.1:0"] }, scouting: { gossip: {'
+        ' enabled: true, multihop: true, autoconnect: { peer: ["router", "peer"] } } },'
+        " transport: { link: { rx: { max_message_size: 1073741824 } } } }"
+    )
+    _assert_restricted(config_from_file(path))
+    tight = tmp_path / "tight.json5"
+    tight.write_text(
+        '{ listen: { endpoints: ["tcp/127.0.0.1:0"] },'
+        " transport: { link: { rx: { max_message_size: 65536 } } } }"
+    )
+    conf = config_from_file(tight)
+    assert json.loads(conf.get_json("transport/link/rx/max_message_size")) == 65536  # kept
 
 
 @pytest.mark.parametrize(
@@ -131,6 +163,7 @@ def test_sample_json5_config_is_loopback_peer_without_multicast() -> None:
     assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
     listen = json.loads(conf.get_json("listen/endpoints"))
     assert listen and all(is_loopback_endpoint(e) for e in listen)
+    _assert_restricted(conf)  # the sample itself, before the service forces anything
 
 
 # --- the inbox (no network) -----------------------------------------------------------------
@@ -165,6 +198,25 @@ def test_inbox_drops_new_keys_beyond_its_cap_and_counts_them() -> None:
         ("c", b"{}"),
     ]
     assert inbox.stats().dropped == 2
+
+
+def test_inbox_caps_pending_keys_per_sender() -> None:
+    inbox = ThreatInbox(max_keys=2)
+    for key in "abc":  # the flooding sender: its third key is dropped
+        inbox.push(replace(_event(f"p/threats/{key}"), sender="flood"))
+    inbox.push(replace(_event("p/threats/z"), sender="op"))  # another sender still gets in
+    inbox.push(replace(_event("p/threats/a", b"op"), sender="op"))  # takes over a pending key
+    inbox.push(replace(_event("p/threats/c"), sender="flood"))  # "flood" holds one key now
+    assert [(e.threat_id, e.sender) for e in inbox.drain()] == [
+        ("a", "op"),
+        ("b", "flood"),
+        ("z", "op"),
+        ("c", "flood"),
+    ]
+    assert (inbox.stats().dropped, inbox.stats().coalesced) == (1, 1)
+    for key in "de":  # a drain frees every sender's slots
+        inbox.push(replace(_event(f"p/threats/{key}"), sender="flood"))
+    assert len(inbox.drain()) == 2
 
 
 def test_inbox_is_thread_safe() -> None:
@@ -223,6 +275,71 @@ def test_huge_payload_is_cut_before_the_inbox(bus: ZenohBus, peer: zenoh.Session
     assert len(got.payload) == MAX_PAYLOAD_BYTES + 1  # still detectably too large
 
 
+def _plain_peer(listen: list[str], connect: list[str]) -> zenoh.Config:
+    """A session with Zenoh's own defaults (gossip, 1 GiB messages), multicast off."""
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("listen/endpoints", json.dumps(listen))
+    conf.insert_json5("connect/endpoints", json.dumps(connect))
+    return conf
+
+
+def test_a_2_mib_put_is_refused_where_zenohs_default_takes_it(
+    cfg: ZenohConfig, bus: ZenohBus
+) -> None:
+    control_port = free_port(socket.SOCK_STREAM)
+    control_got: list[int] = []
+    with (
+        zenoh.open(_plain_peer([f"tcp/127.0.0.1:{control_port}"], [])) as control,
+        zenoh.open(_plain_peer(["tcp/127.0.0.1:0"], [*cfg.listen, f"tcp/127.0.0.1:{control_port}"]))
+        as sender,
+    ):  # fmt: skip
+        control.declare_subscriber(
+            f"{PREFIX}/threats/**", lambda s: control_got.append(len(s.payload.to_bytes()))
+        )
+        key = f"{PREFIX}/threats/huge"
+        pub = _matched_publisher(sender, key)
+
+        def control_subscribed() -> bool:  # a probe reaches the control's subscriber
+            sender.put(f"{PREFIX}/threats/probe", b"{}")
+            return 2 in control_got
+
+        assert wait_for(control_subscribed)
+        pub.put(b"x" * (2 * MAX_MESSAGE_BYTES))
+        sender.put(f"{PREFIX}/threats/after", b'{"id": "after"}')  # the link stays usable
+        drainer = _Drainer(bus)
+        drainer.until(f"{PREFIX}/threats/after")
+        assert wait_for(lambda: 2 * MAX_MESSAGE_BYTES in control_got)  # the default took it
+    drained = [e.key for e in [*drainer.seen, *bus.drain_threat_events()]]
+    assert f"{PREFIX}/threats/probe" in drained and key not in drained
+
+
+def test_peers_told_of_by_gossip_are_not_dialled(cfg: ZenohConfig, bus: ZenohBus) -> None:
+    relay_port, told_port = free_port(socket.SOCK_STREAM), free_port(socket.SOCK_STREAM)
+    relay_conf = _plain_peer([f"tcp/127.0.0.1:{relay_port}"], [])
+    ours_conf = zenoh_config("peer", ["tcp/127.0.0.1:0"], [f"tcp/127.0.0.1:{relay_port}"])
+    default_conf = _plain_peer(["tcp/127.0.0.1:0"], [f"tcp/127.0.0.1:{relay_port}"])
+    told_conf = _plain_peer([f"tcp/127.0.0.1:{told_port}"], [f"tcp/127.0.0.1:{relay_port}"])
+    told_conf.insert_json5("scouting/gossip/autoconnect", "[]")  # it never dials anyone itself
+    with (
+        zenoh.open(relay_conf) as relay,
+        zenoh.open(ours_conf) as ours,
+        zenoh.open(default_conf) as default,
+    ):
+        assert wait_for(lambda: len(list(relay.info.peers_zid())) == 2)
+        with zenoh.open(told_conf) as told:  # the relay gossips its address to both
+            told_zid = str(told.info.zid())
+
+            def peers(session: zenoh.Session) -> set[str]:
+                return {str(z) for z in session.info.peers_zid()}
+
+            assert wait_for(lambda: told_zid in peers(default))  # Zenoh's default dials it
+            time.sleep(0.5)  # the same gossip reached ours: give it the same chance and more
+            assert peers(ours) == {str(relay.info.zid())}
+            assert str(ours.info.zid()) not in peers(told)
+
+
 def _query_status(peer: zenoh.Session) -> list[zenoh.Reply]:
     key = f"{PREFIX}/vehicles/{VEHICLE}/status"
     replies: list[zenoh.Reply] = []
@@ -254,6 +371,45 @@ def test_status_provider_failure_is_an_error_reply(cfg: ZenohConfig) -> None:
         replies = _query_status(s)
     assert len(replies) == 1 and replies[0].err is not None
     assert "estimator not ready" in replies[0].err.payload.to_string()
+
+
+def test_status_answers_the_snapshot_set_without_a_provider(cfg: ZenohConfig) -> None:
+    with ZenohBus(cfg, VEHICLE) as bus, zenoh.open(zenoh_config("peer", (), cfg.listen)) as s:
+        replies = _query_status(s)
+        assert replies[0].err is not None and "not available" in replies[0].err.payload.to_string()
+        bus.set_status_snapshot({"phase": "idle", "position": np.array([1.0, 2.0])})
+        replies = _query_status(s)
+        assert json.loads(replies[0].ok.payload.to_bytes()) == {
+            "phase": "idle",
+            "position": [1.0, 2.0],
+        }
+
+
+def test_status_queries_beyond_the_rate_are_refused_and_counted(cfg: ZenohConfig) -> None:
+    calls = [0]
+
+    def provider() -> Mapping[str, Any]:
+        calls[0] += 1
+        return STATUS
+
+    key = f"{PREFIX}/vehicles/{VEHICLE}/status"
+    with (
+        ZenohBus(cfg, VEHICLE, provider) as bus,
+        zenoh.open(zenoh_config("peer", (), cfg.listen)) as s,
+    ):
+        _query_status(s)  # the queryable is known
+        t0 = time.monotonic()
+        replies = [r for _ in range(200) for r in s.get(key, timeout=1.0)]
+        elapsed_s = time.monotonic() - t0
+        stats = bus.status_stats()
+    ok = [r for r in replies if r.ok is not None]
+    refused = [r for r in replies if r.err is not None]
+    assert len(replies) == 200 and stats.answered + stats.refused >= 200
+    assert len(ok) <= STATUS_BURST + STATUS_QUERIES_PER_S * elapsed_s
+    assert refused and all("rate limited" in r.err.payload.to_string() for r in refused)
+    assert stats.refused == len(refused)
+    # the provider ran at most once per period, not once per query
+    assert calls[0] <= 2 + elapsed_s / STATUS_PROVIDER_PERIOD_S < len(ok)
 
 
 def test_liveliness_token_is_visible_and_goes_with_close(
