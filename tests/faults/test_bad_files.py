@@ -1,15 +1,25 @@
 """Bad files and parameters through the real CLI (a subprocess): exit status 2 and one line on
-stderr naming the input, never a traceback."""
+stderr naming the input, never a traceback; and the world loader fuzzed in-process (an input
+error or a world of finite blocks, never another exception)."""
 
 from __future__ import annotations
 
 import json
+import math
 import subprocess
 import sys
+import tempfile
+from dataclasses import astuple
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from mission_service.adapters.world_files import MAX_BLOCKS, MAX_WORLD_BYTES, load_world
+from mission_service.errors import InputError
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -124,3 +134,121 @@ def test_out_of_range_parameters(
     path = tmp_path / "bad.toml"
     path.write_text(f"[{section}]\n{key} = {value}\n")
     _one_line_exit_2(_cli("simulate", "--config", str(path)), f"{section}.{key}")
+
+
+@pytest.mark.parametrize(
+    ("section", "line", "field"),
+    [
+        ("mission", "yaw_deg = nan", "mission.yaw_deg"),
+        ("mavlink", "link_loss_s = inf", "mavlink.link_loss_s"),
+        ("mpc", "gamma = inf", "mpc.gamma"),
+        ("zenoh", 'prefix = "fleet//x"', "zenoh.prefix"),
+    ],
+)
+def test_non_finite_values_and_a_bad_prefix_exit_2_naming_the_field(
+    tmp_path: Path, terrain: Path, section: str, line: str, field: str
+) -> None:
+    path = tmp_path / "bad.toml"
+    path.write_text(f"[{section}]\n{line}\n")
+    _one_line_exit_2(_cli("simulate", "--config", str(path)), field)
+    _one_line_exit_2(_cli("threat", "add", "t1", "1", "1", "--config", str(path)), field)
+
+
+@pytest.mark.parametrize(
+    "text",
+    [
+        "[mission]\nstart = " + "[" * 50_000 + "]" * 50_000,
+        "[mpc]\nhorizon = 1" + "0" * 5000,
+    ],
+    ids=["nested", "huge-integer"],
+)
+def test_deep_or_huge_toml_exits_2(tmp_path: Path, text: str) -> None:
+    path = tmp_path / "deep.toml"
+    path.write_text(text)
+    _one_line_exit_2(_cli("simulate", "--config", str(path)), "deep.toml", "not valid TOML")
+
+
+@pytest.mark.parametrize(
+    ("text", "what"),
+    [
+        ('{"bounds": {"extents": ' + "[" * 50_000 + "]" * 50_000 + "}}", "nested too deeply"),
+        ('{"bounds": {"extents": [1' + "0" * 5000 + ", 2, 0, 1, 0, 1]}}", "not valid JSON"),
+        ('{"bounds": {"extents": [1' + "0" * 400 + ", 2, 0, 1, 0, 1]}}", "finite"),
+        ('{"bounds": {"extents": [NaN, 2, 0, 1, 0, 1]}}', "not valid JSON"),
+        ('{"bounds": {"extents": [0, 1e999, 0, 1, 0, 1]}}', "finite"),
+    ],
+    ids=["nested", "too-many-digits", "beyond-double", "nan", "overflowing-float"],
+)
+def test_deep_or_huge_world_json_exits_2(
+    tmp_path: Path, terrain: Path, text: str, what: str
+) -> None:
+    world = tmp_path / "world.json"
+    world.write_text(text)
+    proc = _cli("plan", "--terrain", str(terrain), "--start", "1,1", "--goal", "5,5",
+                "--obstacles", str(world))  # fmt: skip
+    _one_line_exit_2(proc, "world.json", what)
+
+
+# --- the world loader, fuzzed in-process ----------------------------------------------------------
+
+json_values = st.recursive(
+    st.none()
+    | st.booleans()
+    | st.floats()
+    | st.integers(-(10**400), 10**400)
+    | st.text(max_size=8),
+    lambda kids: (
+        st.lists(kids, max_size=6) | st.dictionaries(st.text(max_size=8), kids, max_size=4)
+    ),
+    max_leaves=30,
+)
+numbers = st.floats() | st.integers(-(10**400), 10**400) | st.sampled_from([0, 1, 19, -5])
+ordered = st.lists(st.floats(-1e3, 1e3) | st.integers(-1000, 1000), min_size=6, max_size=6).map(
+    lambda v: sorted(v[0:2]) + sorted(v[2:4]) + sorted(v[4:6])
+)  # mostly valid extents: xmin <= xmax, ... (equal ones are refused)
+extents = ordered | st.lists(numbers | json_values, min_size=0, max_size=8)
+worlds = st.fixed_dictionaries(
+    {},
+    optional={
+        "bounds": st.fixed_dictionaries({}, optional={"extents": extents, "color": json_values})
+        | json_values,
+        "blocks": st.lists(st.fixed_dictionaries({"extents": extents}) | json_values, max_size=5)
+        | json_values,
+    },
+)
+WORLD_DIR = Path(tempfile.mkdtemp(prefix="world-fuzz-"))
+
+
+def _world_or_input_error(content: bytes) -> None:
+    path = WORLD_DIR / "w.json"
+    path.write_bytes(content)
+    try:
+        world = load_world(path)
+    except InputError as err:
+        assert "\n" not in str(err).strip()
+        return
+    assert all(math.isfinite(v) for b in (world.bounds, *world.blocks) for v in astuple(b))
+
+
+@given(worlds)
+@settings(max_examples=400, deadline=None)
+def test_fuzzed_worlds_load_or_are_input_errors(world: dict[str, Any]) -> None:
+    _world_or_input_error(json.dumps(world).encode())  # NaN and Infinity go out as such
+
+
+@given(st.binary(max_size=300) | st.text(max_size=300).map(str.encode))
+@settings(max_examples=300, deadline=None)
+def test_any_bytes_as_a_world_load_or_are_input_errors(content: bytes) -> None:
+    _world_or_input_error(content)
+
+
+def test_oversized_worlds_are_refused(tmp_path: Path) -> None:
+    many = tmp_path / "many.json"
+    block = {"extents": [0, 1, 0, 1, 0, 1]}
+    many.write_text(json.dumps({"bounds": block, "blocks": [block] * (MAX_BLOCKS + 1)}))
+    with pytest.raises(InputError, match=f"at most {MAX_BLOCKS}"):
+        load_world(many)
+    huge = tmp_path / "huge.json"
+    huge.write_text(" " * (MAX_WORLD_BYTES + 1))
+    with pytest.raises(InputError, match="larger than"):
+        load_world(huge)
