@@ -9,11 +9,13 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from mission_service.core.signed import sign_message
 from mission_service.core.threats import (
     MAX_PAYLOAD_BYTES,
     Rejection,
     Threat,
     ThreatBook,
+    check_removal,
     disk_touches_rectangle,
     parse_threat,
 )
@@ -89,6 +91,54 @@ def test_each_rule_rejects_with_its_reason(key: str, payload: bytes, reason: str
     got = _parse(key, payload)
     assert isinstance(got, Rejection)
     assert got.reason == reason
+
+
+def test_signature_fields_are_accepted_and_ignored_without_a_key() -> None:
+    signed = _json(id="t", x=1, y=1, sender="op@host", seq=2**53 - 1, hmac="aB" * 32, stamp=1.0)
+    assert isinstance(_parse("t", signed), Threat)  # the bus authenticated it (or has no key)
+
+
+@pytest.mark.parametrize(
+    "fields",
+    [
+        {"sender": "two words"},
+        {"sender": ""},
+        {"sender": 7},
+        {"seq": 0},
+        {"seq": 2**53},
+        {"seq": 1.5},
+        {"seq": "1"},
+        {"hmac": "ab"},
+        {"hmac": "zz" * 32},
+    ],
+)
+def test_malformed_signature_fields_are_schema_errors(fields: dict[str, object]) -> None:
+    got = _parse("t", _json(id="t", x=1, y=1, **fields))
+    assert isinstance(got, Rejection) and got.reason == "schema"
+
+
+def test_a_removal_without_a_key_is_allowed_with_one_it_must_be_signed() -> None:
+    kw = {"received_unix_s": RECV_UNIX_S}
+    assert check_removal("t", b"", **kw) is None
+    key, key_expr = b"k" * 32, "fleet/threats/t"
+    signed = sign_message(
+        {}, operation="delete", key_expr=key_expr, key=key, sender="op", seq=1, stamp=RECV_UNIX_S
+    )
+    attachment = json.dumps(signed).encode()
+    assert check_removal("t", attachment, hmac_key=key, key_expr=key_expr, **kw) is None
+    for bad, reason in (
+        (b"", "hmac"),
+        (json.dumps({**signed, "extra": 1}).encode(), "schema"),
+        (attachment, "hmac"),  # verified against another key below
+    ):
+        other = "fleet/threats/u" if bad is attachment else key_expr
+        got = check_removal("t", bad, hmac_key=key, key_expr=other, **kw)
+        assert isinstance(got, Rejection) and got.reason == reason
+    put_signed = sign_message(
+        {}, operation="put", key_expr=key_expr, key=key, sender="op", seq=2, stamp=RECV_UNIX_S
+    )  # a tag for a PUT on the same key is not a removal's
+    got = check_removal("t", json.dumps(put_signed).encode(), hmac_key=key, key_expr=key_expr, **kw)
+    assert isinstance(got, Rejection) and got.reason == "hmac"
 
 
 def test_radius_bound_is_inclusive_and_configurable() -> None:
