@@ -74,7 +74,6 @@ from mission_service.config import ZenohConfig
 from mission_service.core.rate_limit import TokenBucket
 from mission_service.core.signed import (
     DECODE_REASONS,
-    DEFAULT_MAX_SENDERS,
     SIGNATURE_FIELDS,
     Operation,
     Rejection,
@@ -87,8 +86,13 @@ EventKind = Literal["put", "delete"]
 
 log = logging.getLogger(__name__)
 
-DEFAULT_MAX_KEYS = 256
+DEFAULT_MAX_KEYS = 1024
 """Distinct threat keys one sender may have pending in the inbox between two drains."""
+
+DEFAULT_MAX_SENDERS = 16
+"""Threat senders whose ``seq`` the bus remembers. With the inbox's cap per sender this bounds
+the inbox: at most 16 x 1,024 events of at most 2 x 4 KiB (about 140 MB, and only key holders
+can fill it; real reports are under 300 bytes)."""
 
 MAX_MESSAGE_BYTES = 1 << 20
 """The largest Zenoh message a session accepts (``transport/link/rx/max_message_size``)."""
@@ -434,6 +438,11 @@ class ZenohBus:
         except zenoh.ZError as err:
             raise InputError(f"zenoh: cannot open session: {err}") from None
         self._session = session
+        if self._threat_auth is None:
+            log.info(
+                "threat reports are not authenticated (no [zenoh] threat_hmac_key_file/_env): "
+                "anyone who can reach this bus can add and remove no-fly zones"
+            )
         try:
             self._entities = [
                 session.declare_subscriber(f"{self._threats_root}**", self._on_threat),

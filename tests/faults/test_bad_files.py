@@ -126,6 +126,10 @@ def test_simulate_obstacle_over_start_or_goal(
         ("vehicle", "hover_thrust", "1.5"),
         ("vehicle", "hover_thrust", "0.0"),
         ("mpc", "dt", '"fast"'),
+        ("mission", "yaw_deg", "nan"),
+        ("mavlink", "link_loss_s", "inf"),
+        ("mpc", "gamma", "inf"),
+        ("zenoh", "prefix", '"fleet//x"'),
     ],
 )
 def test_out_of_range_parameters(
@@ -134,24 +138,9 @@ def test_out_of_range_parameters(
     path = tmp_path / "bad.toml"
     path.write_text(f"[{section}]\n{key} = {value}\n")
     _one_line_exit_2(_cli("simulate", "--config", str(path)), f"{section}.{key}")
-
-
-@pytest.mark.parametrize(
-    ("section", "line", "field"),
-    [
-        ("mission", "yaw_deg = nan", "mission.yaw_deg"),
-        ("mavlink", "link_loss_s = inf", "mavlink.link_loss_s"),
-        ("mpc", "gamma = inf", "mpc.gamma"),
-        ("zenoh", 'prefix = "fleet//x"', "zenoh.prefix"),
-    ],
-)
-def test_non_finite_values_and_a_bad_prefix_exit_2_naming_the_field(
-    tmp_path: Path, terrain: Path, section: str, line: str, field: str
-) -> None:
-    path = tmp_path / "bad.toml"
-    path.write_text(f"[{section}]\n{line}\n")
-    _one_line_exit_2(_cli("simulate", "--config", str(path)), field)
-    _one_line_exit_2(_cli("threat", "add", "t1", "1", "1", "--config", str(path)), field)
+    _one_line_exit_2(
+        _cli("threat", "add", "t1", "1", "1", "--config", str(path)), f"{section}.{key}"
+    )
 
 
 @pytest.mark.parametrize(
