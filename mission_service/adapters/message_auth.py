@@ -143,10 +143,13 @@ def default_sender() -> str:
 
 
 def default_seq_file(environ: Mapping[str, str]) -> Path:
-    """``$XDG_STATE_HOME/mission-service/seq``, else ``~/.local/state/mission-service/seq``."""
-    state = environ.get("XDG_STATE_HOME")
-    base = Path(state) if state else Path(environ.get("HOME", "~")).expanduser() / ".local/state"
-    return base / "mission-service" / "seq"
+    """``$XDG_STATE_HOME/mission-service/seq``, else ``$HOME/.local/state/mission-service/seq``;
+    InputError when neither variable is set (then ``[zenoh] seq_file`` must be)."""
+    if state := environ.get("XDG_STATE_HOME"):
+        return Path(state) / "mission-service" / "seq"
+    if home := environ.get("HOME"):
+        return Path(home) / ".local" / "state" / "mission-service" / "seq"
+    raise InputError("zenoh.seq_file: not set, and neither $XDG_STATE_HOME nor $HOME is")
 
 
 class SeqFile:

@@ -398,6 +398,17 @@ def test_unsigned_flood_on_the_key_never_keeps_the_signed_report_out(
     assert all(e.sender == "op" for e in applier.events)  # only signed events reached the inbox
 
 
+def test_unsigned_reports_on_many_keys_never_lock_a_signed_one_out(signed_bus: SignedBus) -> None:
+    sb = signed_bus
+    for k in range(1500):  # more keys than a sender may hold pending (1,024)
+        sb.session.put(f"fleet/threats/junk{k}", b'{"id": "junk", "x": 1, "y": 1}')
+    sb.put({"id": "late", "x": 10.0, "y": 10.0, "radius_m": 5.0}, seq=1)
+    assert wait_for(lambda: sb.applier.zone("late") == (10.0, 10.0, 5.0))
+    assert wait_for(lambda: sb.rejected("hmac") == 1500)
+    assert sb.bus.inbox_stats().dropped == 0
+    assert {e.threat_id for e in sb.applier.events} == {"late"}
+
+
 def test_the_cli_signs_with_a_seq_kept_across_runs_and_clock_steps(
     signed_bus: SignedBus, tmp_path: Path
 ) -> None:

@@ -132,6 +132,8 @@ def test_a_seq_file_that_is_not_a_number_is_an_input_error(tmp_path: Path) -> No
 def test_default_seq_file_follows_xdg_state_home() -> None:
     assert default_seq_file({"XDG_STATE_HOME": "/s"}) == Path("/s/mission-service/seq")
     assert default_seq_file({"HOME": "/h"}) == Path("/h/.local/state/mission-service/seq")
+    with pytest.raises(InputError, match="seq_file"):
+        default_seq_file({})
 
 
 def test_sign_for_sending_names_what_cannot_be_signed() -> None:
