@@ -4,7 +4,7 @@ Key space (INTERFACE.md "Zenoh"), with ``P = {prefix}`` and ``V = P/vehicles/{ve
 
 * ``P/threats/{threat_id}``: PUT a JSON report, DELETE lifts it (subscribed as ``P/threats/**``);
 * ``V/state``, ``V/plan``, ``V/events``: JSON publications;
-* ``V/status``: a queryable answering the JSON of a provider callable;
+* ``V/status``: a queryable answering the last status snapshot (below);
 * ``V/alive``: a liveliness token while the bus is open.
 
 Every session is opened in peer or client mode with multicast scouting off and, unless the caller
