@@ -46,6 +46,7 @@ from mission_service.adapters.autopilot_link import AutopilotLink
 from mission_service.adapters.flight_log import FlightRecorder, check_writable, log_row
 from mission_service.adapters.mavlink_codec import set_attitude_target_rates
 from mission_service.adapters.mavlink_udp import UdpMavlink
+from mission_service.adapters.message_auth import RejectionLog
 from mission_service.adapters.zenoh_bus import ZenohBus
 from mission_service.clock import Clock, SystemClock
 from mission_service.core.airspace import ThreatDesk, ZoneChange
@@ -301,6 +302,7 @@ class MissionService:
         self._stop_requested = threading.Event()
         self._snapshot: dict[str, Any] = {"vehicle": setup.cfg.vehicle.id, "phase": "starting"}
         self._restarting = threading.Event()
+        self._rejections = RejectionLog(log, "threat report")
         self._plan_outstanding = False
         self._log_phase = ""
         self._exit: int | None = None
@@ -418,7 +420,6 @@ class MissionService:
         self.bus = ZenohBus(
             self.cfg.zenoh,
             self.cfg.vehicle.id,
-            self.status,
             clock=self.clock.monotonic,
             unix_clock=self.clock.wall,
             allow_non_loopback=self.cfg.zenoh.allow_non_loopback,
@@ -455,6 +456,7 @@ class MissionService:
             if now - last_status >= STATUS_PERIOD_S:
                 last_status = now
                 self._refresh_snapshot()
+                self.bus.set_status_snapshot(self._snapshot)
             if now - last_state >= STATE_PERIOD_S:
                 last_state = now
                 self._publish_state()
@@ -613,14 +615,11 @@ class MissionService:
             received = ev.received_s - self.t_origin_s
             if ev.kind == "delete":
                 refused = check_removal(
-                    ev.threat_id,
-                    ev.attachment,
-                    received_unix_s=ev.received_unix_s,
-                    hmac_key=bus.threat_hmac_key,
+                    ev.threat_id, ev.attachment, received_unix_s=ev.received_unix_s
                 )
                 if refused is not None:
                     self.desk.book.reject(refused)
-                    log.warning("threat removal rejected: %s %s", refused.reason, refused.detail)
+                    self._rejections.note(refused, ev.key)
                     continue
                 change = self.desk.remove(ev.threat_id, received)
                 if change is not None:
@@ -634,11 +633,10 @@ class MissionService:
                 received_unix_s=ev.received_unix_s,
                 extent=extent,
                 max_radius_m=self.cfg.zenoh.max_radius_m,
-                hmac_key=bus.threat_hmac_key,
             )
             if isinstance(parsed, Rejection):
                 self.desk.book.reject(parsed)
-                log.warning("threat report rejected: %s %s", parsed.reason, parsed.detail)
+                self._rejections.note(parsed, ev.key)
                 continue
             change = self.desk.report(parsed)
             if change is not None:
@@ -721,7 +719,9 @@ class MissionService:
                 "removed": counters.removed,
                 "expired": counters.expired,
             },
-            "inbox": self.bus.inbox_stats().__dict__ if self.bus else {},
+            "inbox": asdict(self.bus.inbox_stats()) if self.bus else {},
+            "status_queries": asdict(self.bus.status_stats()) if self.bus else {},
+            "rejections": self._rejections.counts(),
             "mavlink": self.link.counters.__dict__ if self.link else {},
             "loop": self.loop.stats.summary() if self.loop else {},
             "director": asdict(r.counters) if r is not None else {},
