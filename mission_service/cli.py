@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any, NoReturn
 
 from mission_service.errors import InputError
+from mission_service.types import DEFAULT_MAX_CELLS
 
 EXIT_INPUT = 2
 MAX_GENERATED_CELLS = 4096
@@ -40,7 +41,7 @@ def _floats(text: str, n_min: int, n_max: int, what: str) -> tuple[float, ...]:
     return values
 
 
-def _plan_document(path: Any, plan_ms: float) -> dict[str, Any]:
+def _plan_document(path: Any, plan_ms: float, frame: Any) -> dict[str, Any]:
     doc: dict[str, Any] = {
         "planner": path.planner,
         "alpha": path.alpha,
@@ -51,28 +52,88 @@ def _plan_document(path: Any, plan_ms: float) -> dict[str, Any]:
     }
     if path.nodes is not None:
         doc["nodes"] = path.nodes.tolist()
+    if frame is not None:
+        doc["waypoints_wgs84"] = frame.waypoints_wgs84(path.waypoints_m)
     return doc
+
+
+def _write_text(flag: str, out: Path, text: str) -> None:
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(text, encoding="utf-8")
+    except OSError as err:
+        raise InputError(f"{flag}: cannot write '{out}': {err.strerror}") from None
+
+
+def _plan_frame(args: argparse.Namespace, terrain: Any) -> Any:
+    """The world's WGS84 frame: the terrain's georeference, else ``--origin``, else None."""
+    from mission_service.adapters.geodesy import GeoFrame
+    from mission_service.types import GeoReference
+
+    if terrain is not None and terrain.geo is not None:
+        return GeoFrame(terrain.geo)
+    if args.origin:
+        return GeoFrame(GeoReference(*_floats(args.origin, 2, 2, "--origin")))
+    if args.wgs84 or args.geojson:
+        flag = "--wgs84" if args.wgs84 else "--geojson"
+        raise InputError(
+            f"{flag}: the world is not georeferenced (a terrain with a CRS, or --origin)"
+        )
+    return None
+
+
+def _plan_points(args: argparse.Namespace, frame: Any, n_max: int) -> tuple[Any, Any, list[Any]]:
+    """``--start``, ``--goal`` and the ``--no-fly`` zones in world metres."""
+    from mission_service.types import NoFlyZone
+
+    start = _floats(args.start, 2, n_max, "--start")
+    goal = _floats(args.goal, 2, n_max, "--goal")
+    zones_given = [_floats(z, 3, 3, "--no-fly") for z in args.no_fly]
+    if any(z[2] <= 0 for z in zones_given):
+        raise InputError("--no-fly: radius must be positive")
+    if not args.wgs84:
+        return start, goal, [NoFlyZone(*z) for z in zones_given]
+    for flag, point in (
+        ("--start", start),
+        ("--goal", goal),
+        *(("--no-fly", z) for z in zones_given),
+    ):
+        if not (-90.0 <= point[0] <= 90.0 and -180.0 <= point[1] <= 180.0):
+            raise InputError(f"{flag}: {point[0]},{point[1]} is not a latitude,longitude")
+
+    def world(p: tuple[float, ...]) -> tuple[float, ...]:
+        x, y = frame.to_world(p[0], p[1])
+        return (float(x), float(y), *p[2:])
+
+    zones = [frame.zone_to_world(*z) for z in zones_given]
+    return world(start), world(goal), zones
 
 
 def _cmd_plan(args: argparse.Namespace) -> int:
     from mission_service.adapters.terrain_files import load_terrain
     from mission_service.adapters.world_files import load_world
-    from mission_service.types import NoFlyZone
+    from mission_service.types import GeoReference
 
     alphas = _floats(args.alpha, 1, 16, "--alpha")
     if any(a < 0 for a in alphas):
         raise InputError("--alpha: must be >= 0")
+    if args.max_cells < 4:
+        raise InputError("--max-cells: must be at least 4")
     blocks = load_world(Path(args.obstacles)).blocks if args.obstacles else ()
-    zones = [NoFlyZone(*_floats(z, 3, 3, "--no-fly")) for z in args.no_fly]
-    if any(z.radius_m <= 0 for z in zones):
-        raise InputError("--no-fly: radius must be positive")
     plans: list[tuple[Any, float]] = []
     terrain = None
-    if args.planner == "visibility":
+    if args.planner == "grid":
+        if not args.terrain:
+            raise InputError("--terrain: required by the grid planner")
+        origin = GeoReference(*_floats(args.origin, 2, 2, "--origin")) if args.origin else None
+        terrain = load_terrain(
+            Path(args.terrain), dx_m=args.dx, dy_m=args.dy, origin=origin, max_cells=args.max_cells
+        )
+    frame = _plan_frame(args, terrain)
+    start, goal, zones = _plan_points(args, frame, 3 if args.planner == "visibility" else 2)
+    if terrain is None:
         from mission_service.core.visibility import plan_visibility
 
-        start = _floats(args.start, 2, 3, "--start")
-        goal = _floats(args.goal, 2, 3, "--goal")
         s3 = (start[0], start[1], start[2] if len(start) > 2 else 0.0)
         g3 = (goal[0], goal[1], goal[2] if len(goal) > 2 else 0.0)
         for alpha in alphas:
@@ -82,29 +143,26 @@ def _cmd_plan(args: argparse.Namespace) -> int:
     else:
         from mission_service.core.grid_planner import GridPlanner
 
-        if not args.terrain:
-            raise InputError("--terrain: required by the grid planner")
-        terrain = load_terrain(Path(args.terrain), dx_m=args.dx, dy_m=args.dy)
-        sx, sy = _floats(args.start, 2, 2, "--start")
-        gx, gy = _floats(args.goal, 2, 2, "--goal")
         for alpha in alphas:
             planner = GridPlanner(terrain, alpha, blocks)
             t0 = time.perf_counter()
-            path = planner.plan((sx, sy), (gx, gy), no_fly=zones, clearance_m=args.clearance_m)
+            path = planner.plan(
+                (start[0], start[1]), (goal[0], goal[1]), no_fly=zones, clearance_m=args.clearance_m
+            )
             plans.append((path, (time.perf_counter() - t0) * 1e3))
-    docs = [_plan_document(p, ms) for p, ms in plans]
+    docs = [_plan_document(p, ms, frame) for p, ms in plans]
     doc = dict(docs[0])
     if len(docs) > 1:
         doc["alternatives"] = docs[1:]
     if args.json == "-":
         print(json.dumps(doc))
     elif args.json:
-        out = Path(args.json)
-        try:
-            out.parent.mkdir(parents=True, exist_ok=True)
-            out.write_text(json.dumps(doc, indent=1) + "\n", encoding="utf-8")
-        except OSError as err:
-            raise InputError(f"--json: cannot write '{out}': {err.strerror}") from None
+        _write_text("--json", Path(args.json), json.dumps(doc, indent=1) + "\n")
+    if args.geojson:
+        from mission_service.adapters.geojson import plan_geojson
+
+        geojson = plan_geojson(frame, [p for p, _ in plans], zones, blocks)
+        _write_text("--geojson", Path(args.geojson), json.dumps(geojson, indent=1) + "\n")
     if args.png:
         from mission_service.plots import plot_plans_top
 
@@ -220,11 +278,19 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("plan", help="plan a path and print/write it")
     p.add_argument("--terrain")
-    p.add_argument("--start", required=True, help="X,Y (visibility: X,Y[,Z])")
-    p.add_argument("--goal", required=True, help="X,Y (visibility: X,Y[,Z])")
+    p.add_argument("--start", required=True, help="X,Y (visibility: X,Y[,Z]; --wgs84: LAT,LON)")
+    p.add_argument("--goal", required=True, help="X,Y (visibility: X,Y[,Z]; --wgs84: LAT,LON)")
     p.add_argument("--alpha", default="2", help="A or a list A1,A2,... (one path each)")
     p.add_argument("--clearance-m", type=float, default=2.0)
     p.add_argument("--no-fly", action="append", default=[], metavar="X,Y,R")
+    p.add_argument(
+        "--wgs84", action="store_true", help="--start, --goal, --no-fly in LAT,LON degrees"
+    )
+    p.add_argument("--origin", metavar="LAT,LON", help="georeference a terrain without a CRS")
+    p.add_argument("--geojson", metavar="OUT", help="the path(s) and zones as RFC 7946 GeoJSON")
+    p.add_argument(
+        "--max-cells", type=int, default=DEFAULT_MAX_CELLS, help="largest terrain loaded (cells)"
+    )
     p.add_argument("--obstacles", help="rotorpy world JSON")
     p.add_argument("--planner", choices=("grid", "visibility"), default="grid")
     p.add_argument("--dx", type=float)

@@ -13,13 +13,21 @@ import os
 import tomllib
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Discriminator,
+    Field,
+    Tag,
+    ValidationError,
+    model_validator,
+)
 
 from mission_service.errors import InputError
 from mission_service.text_files import read_text
-from mission_service.types import GRAVITY_M_S2
+from mission_service.types import DEFAULT_MAX_CELLS, GRAVITY_M_S2
 
 ENV_PREFIX = "MISSION_"
 
@@ -36,15 +44,54 @@ class VehicleConfig(_Section):
     """Normalised thrust (0..1) that holds the vehicle in hover."""
 
 
+class GeoPoint(_Section):
+    """A WGS84 position in a config: ``{lat = .., lon = ..}`` in degrees."""
+
+    lat: float = Field(ge=-90.0, le=90.0)
+    lon: float = Field(ge=-180.0, le=180.0)
+
+
+def _position_kind(value: Any) -> str:
+    return "lat_lon" if isinstance(value, dict | GeoPoint) else "xy"
+
+
+WorldOrGeo = Annotated[
+    Annotated[GeoPoint, Tag("lat_lon")] | Annotated[tuple[float, float], Tag("xy")],
+    Discriminator(_position_kind),
+]
+"""A horizontal position as written: world ``[x, y]`` metres or ``{lat, lon}`` degrees."""
+
+
+def _world_xy(value: WorldOrGeo, name: str) -> tuple[float, float]:
+    if isinstance(value, GeoPoint):
+        raise InputError(
+            f"mission.{name} is given as lat/lon: read it from mission_setup.load_mission(cfg)"
+        )
+    return value
+
+
 class MissionConfig(_Section):
-    """``[mission]``: where to fly and how."""
+    """``[mission]``: where to fly and how.
+
+    ``start``, ``goal`` and ``home`` are written as world ``[x, y]`` or as ``{lat, lon}``
+    (``*_given`` hold them as written); :func:`mission_setup.load_mission` resolves lat/lon to
+    world metres, and the properties ``start``, ``goal``, ``home`` and ``home_xy`` give world
+    ``(x, y)`` tuples from then on.
+    """
+
+    model_config = ConfigDict(serialize_by_alias=True)
 
     terrain: Path | None = None
     obstacles: Path | None = None
-    start: tuple[float, float] = (5.0, 5.0)
-    goal: tuple[float, float] = (45.0, 45.0)
-    home: tuple[float, float] | None = None
-    """World (x, y) of the autopilot's local origin; default: the start."""
+    origin: GeoPoint | None = None
+    """Georeferences a terrain without a CRS (the centre of its south-west cell), or moves the
+    world origin of one with a CRS."""
+    max_cells: int = Field(default=DEFAULT_MAX_CELLS, ge=4, le=1 << 30)
+    """The largest terrain loaded, in cells (checked from the file's header)."""
+    start_given: WorldOrGeo = Field(default=(5.0, 5.0), alias="start")
+    goal_given: WorldOrGeo = Field(default=(45.0, 45.0), alias="goal")
+    home_given: WorldOrGeo | None = Field(default=None, alias="home")
+    """The autopilot's local origin; default: the start."""
     alpha: float = Field(default=2.0, ge=0.0)
     speed_m_s: float = Field(default=2.0, gt=0.0, le=15.0)
     clearance_m: float = Field(default=2.0, ge=0.0)
@@ -55,9 +102,25 @@ class MissionConfig(_Section):
     """How long to hover at the goal before landing."""
 
     @property
+    def start(self) -> tuple[float, float]:
+        """World (x, y) of the start."""
+        return _world_xy(self.start_given, "start")
+
+    @property
+    def goal(self) -> tuple[float, float]:
+        """World (x, y) of the goal."""
+        return _world_xy(self.goal_given, "goal")
+
+    @property
+    def home(self) -> tuple[float, float] | None:
+        """World (x, y) of the autopilot's local origin as configured (None: the start)."""
+        return None if self.home_given is None else _world_xy(self.home_given, "home")
+
+    @property
     def home_xy(self) -> tuple[float, float]:
         """The world point of the autopilot's local origin."""
-        return self.home if self.home is not None else self.start
+        home = self.home
+        return home if home is not None else self.start
 
 
 class MpcConfig(_Section):
@@ -205,8 +268,11 @@ def config_from_mapping(
         cfg = Config.model_validate(merged)
     except ValidationError as err:
         raise InputError(_format_error(err, source)) from None
-    for name, value in (("mission.start", cfg.mission.start), ("mission.goal", cfg.mission.goal)):
-        if not all(math.isfinite(v) for v in value):
+    for name, value in (
+        ("mission.start", cfg.mission.start_given),
+        ("mission.goal", cfg.mission.goal_given),
+    ):
+        if isinstance(value, tuple) and not all(math.isfinite(v) for v in value):
             raise InputError(f"{source}: {name}: must be finite")
     return cfg
 

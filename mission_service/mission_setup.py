@@ -1,18 +1,22 @@
 """From a validated config to the mission's parts: terrain, obstacles, route settings, controller.
 
 Shared by ``simulate`` and ``run`` so that both fly the same mission with the same parameters.
+Positions the config gives in lat/lon are resolved to world metres here: ``setup.cfg`` is the
+config with ``[mission] start``, ``goal`` and ``home`` as world ``(x, y)`` tuples.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cached_property
+from pathlib import Path
 
 import numpy as np
 
+from mission_service.adapters.geodesy import GeoFrame
 from mission_service.adapters.terrain_files import BUNDLED_TERRAIN, load_terrain
 from mission_service.adapters.world_files import load_world
-from mission_service.config import Config
+from mission_service.config import Config, GeoPoint, WorldOrGeo
 from mission_service.core.controller import FlightController
 from mission_service.core.flatness import FlatnessParams
 from mission_service.core.metrics import Limits
@@ -21,7 +25,7 @@ from mission_service.core.reference import ReferenceLimits
 from mission_service.core.route import RouteSettings
 from mission_service.core.terrain import Terrain
 from mission_service.errors import InputError
-from mission_service.types import Block, FloatArray
+from mission_service.types import Block, FloatArray, GeoReference
 
 
 @dataclass(frozen=True, eq=False)
@@ -40,6 +44,11 @@ class MissionSetup:
         """The autopilot's local origin in the world: ``[mission] home`` on the terrain."""
         hx, hy = self.cfg.mission.home_xy
         return np.array([hx, hy, float(self.terrain.height_at(hx, hy))])
+
+    @cached_property
+    def geo(self) -> GeoFrame | None:
+        """World <-> WGS84 conversions of a georeferenced world (None: a local world)."""
+        return None if self.terrain.geo is None else GeoFrame(self.terrain.geo)
 
     @property
     def log_limits(self) -> Limits:
@@ -63,12 +72,38 @@ class MissionSetup:
         )
 
 
+def _resolve(
+    value: WorldOrGeo, name: str, frame: GeoFrame | None, terrain: Path
+) -> tuple[float, float]:
+    if not isinstance(value, GeoPoint):
+        return value
+    if frame is None:
+        raise InputError(
+            f"mission.{name}: given as lat/lon, but the terrain {terrain} is not georeferenced "
+            "(give [mission] origin = {lat, lon}, or a terrain with a CRS)"
+        )
+    x, y = frame.to_world(value.lat, value.lon)
+    return float(x), float(y)
+
+
 def load_mission(cfg: Config) -> MissionSetup:
-    """Load the terrain and obstacles a config names and check its points lie on the terrain."""
-    terrain_path = cfg.mission.terrain if cfg.mission.terrain is not None else BUNDLED_TERRAIN
-    terrain = load_terrain(terrain_path)
-    blocks = load_world(cfg.mission.obstacles).blocks if cfg.mission.obstacles else ()
+    """Load the terrain and obstacles a config names, resolve lat/lon positions to world metres
+    and check that the mission's points lie on the terrain."""
     m = cfg.mission
+    terrain_path = m.terrain if m.terrain is not None else BUNDLED_TERRAIN
+    origin = None if m.origin is None else GeoReference(m.origin.lat, m.origin.lon)
+    terrain = load_terrain(terrain_path, origin=origin, max_cells=m.max_cells)
+    frame = None if terrain.geo is None else GeoFrame(terrain.geo)
+    home = None if m.home_given is None else _resolve(m.home_given, "home", frame, terrain_path)
+    m = m.model_copy(
+        update={
+            "start_given": _resolve(m.start_given, "start", frame, terrain_path),
+            "goal_given": _resolve(m.goal_given, "goal", frame, terrain_path),
+            "home_given": home,
+        }
+    )
+    cfg = cfg.model_copy(update={"mission": m})
+    blocks = load_world(m.obstacles).blocks if m.obstacles else ()
     for name, (x, y) in (("start", m.start), ("goal", m.goal), ("home", m.home_xy)):
         if not bool(terrain.contains(x, y)):
             xmin, xmax, ymin, ymax = terrain.extent_m

@@ -7,16 +7,22 @@ only in :mod:`mission_service.adapters.frames` (the MAVLink side).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
+
+from mission_service.errors import InputError
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
 GRAVITY_M_S2 = 9.80665
 """Standard gravity, used everywhere g appears (eq. 2.3, 2.5, 3.6)."""
+
+DEFAULT_MAX_CELLS = 4096 * 4096
+"""``[mission] max_cells``: the largest terrain loaded (the planner's graph grows with it)."""
 
 
 @dataclass(frozen=True)
@@ -26,6 +32,25 @@ class NoFlyZone:
     x_m: float
     y_m: float
     radius_m: float
+
+
+@dataclass(frozen=True)
+class GeoReference:
+    """Where a georeferenced world sits on the Earth: the WGS84 point of its origin (x = y = 0).
+
+    The world frame is then a local plane at that point (x true east, y true north there) and
+    z is metres above mean sea level, the DEM's vertical datum and MAVLink's AMSL altitudes;
+    :mod:`mission_service.adapters.geodesy` does the conversions. Horizontal datum: WGS84.
+    """
+
+    lat_deg: float
+    lon_deg: float
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.lat_deg) and -90.0 < self.lat_deg < 90.0):
+            raise InputError(f"origin latitude {self.lat_deg} deg is not in (-90, 90)")
+        if not (math.isfinite(self.lon_deg) and -180.0 <= self.lon_deg <= 180.0):
+            raise InputError(f"origin longitude {self.lon_deg} deg is not in [-180, 180]")
 
 
 @dataclass(frozen=True)

@@ -4,7 +4,7 @@ Cell ``(ix, iy)`` has its centre at ``x = origin_x_m + ix * dx_m``, ``y = origin
 (world ENU; the loaders put the origin at the centre of the south-west cell, so both offsets are 0
 for every terrain the project loads). Row 0 of ``heights_m`` is the south edge; it is indexed
 ``[iy, ix]``. Between cell centres the height is the bilinear interpolation of the four cells
-around the point.
+around the point. ``geo`` places a georeferenced world on WGS84 (None: a local world).
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from mission_service.errors import InputError
-from mission_service.types import FloatArray
+from mission_service.types import FloatArray, GeoReference
 
 
 @dataclass(frozen=True, eq=False)
@@ -32,6 +32,7 @@ class Terrain:
     dy_m: float
     origin_x_m: float = 0.0
     origin_y_m: float = 0.0
+    geo: GeoReference | None = None
     valid: NDArray[np.bool_] = field(init=False)
     _filled_m: FloatArray = field(init=False, repr=False)
 
