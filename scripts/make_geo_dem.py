@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import rasterio
 from pyproj import Transformer
-from rasterio.transform import from_origin
+from rasterio.transform import Affine
 
 from mission_service.core.terrain_gen import fractal_terrain
 
@@ -39,7 +39,7 @@ def write_dem(out: Path) -> Path:
     east, north = Transformer.from_crs("EPSG:4326", CRS, always_xy=True).transform(
         NEAR_LAT_LON[1], NEAR_LAT_LON[0]
     )
-    transform = from_origin(round(east), round(north), CELL_M, CELL_M)
+    transform = Affine(CELL_M, 0.0, round(east), 0.0, -CELL_M, round(north))
     profile = {
         "driver": "GTiff",
         "width": SIZE,

@@ -382,17 +382,12 @@ def _plain_raster(ds: Any) -> _Grid:
     return _Grid(heights.copy(), abs(t.a) * unit, abs(t.e) * unit)
 
 
-def _pixel_to_crs(t: Affine, col: Any, row: Any) -> tuple[Any, Any]:
-    """The geotransform: pixel ``(col, row)`` (corner-based, centres at +0.5) -> CRS ``(x, y)``."""
-    return t.a * col + t.b * row + t.c, t.d * col + t.e * row + t.f
-
-
 def _resample(ds: Any, crs: CRS, max_cells: int, origin: GeoReference | None) -> _Grid:
     """A georeferenced raster on the world grid (see the module docstring)."""
     t: Affine = ds.transform
     w, h = ds.width, ds.height
     if origin is None:
-        corners = [_pixel_to_crs(t, c, r) for c in (0.5, w - 0.5) for r in (0.5, h - 0.5)]
+        corners = [t @ (c, r) for c in (0.5, w - 0.5) for r in (0.5, h - 0.5)]
         sw = min(corners, key=lambda p: p[0] + p[1])
         lon, lat = Transformer.from_crs(crs, WGS84, always_xy=True).transform(*sw)
         origin = GeoReference(float(lat), float(lon))
@@ -401,13 +396,13 @@ def _resample(ds: Any, crs: CRS, max_cells: int, origin: GeoReference | None) ->
     # Cell sizes: the world lengths of one pixel step along a row and a column at the centre.
     cols = np.array([w / 2 - 0.5, w / 2 + 0.5, w / 2, w / 2])
     rows = np.array([h / 2, h / 2, h / 2 - 0.5, h / 2 + 0.5])
-    cx, cy = to_world.transform(*_pixel_to_crs(t, cols, rows))
+    cx, cy = to_world.transform(*(t @ (cols, rows)))
     dx = float(np.hypot(cx[1] - cx[0], cy[1] - cy[0]))
     dy = float(np.hypot(cx[3] - cx[2], cy[3] - cy[2]))
     # The world grid spans the raster's pixel centres east and north of the origin.
     edge_c = np.concatenate([np.arange(w), np.arange(w), np.zeros(h), np.full(h, w - 1)]) + 0.5
     edge_r = np.concatenate([np.zeros(w), np.full(w, h - 1), np.arange(h), np.arange(h)]) + 0.5
-    bx, by = to_world.transform(*_pixel_to_crs(t, edge_c, edge_r))
+    bx, by = to_world.transform(*(t @ (edge_c, edge_r)))
     if not (np.all(np.isfinite(bx)) and np.all(np.isfinite(by)) and dx > 0 and dy > 0):
         raise InputError("raster footprint does not transform to the world frame")
     if not (MIN_CELL_M <= dx <= MAX_CELL_M and MIN_CELL_M <= dy <= MAX_CELL_M):
@@ -428,7 +423,9 @@ def _resample(ds: Any, crs: CRS, max_cells: int, origin: GeoReference | None) ->
         dst_crs=frame.crs.to_wkt(),
         dst_nodata=np.nan,
         resampling=rasterio.warp.Resampling.bilinear,
-        tolerance=0.0,
+        tolerance=0.0,  # the exact transformation at every cell, not GDAL's approximation
+        XSCALE=1,  # plain bilinear between the 4 pixel centres around each point (GDAL
+        YSCALE=1,  # otherwise widens the kernel where a chunk's window is larger, as rotated)
     )
     return _Grid(north_up[::-1].copy(), dx, dy, origin)
 
