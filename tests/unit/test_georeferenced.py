@@ -222,8 +222,9 @@ def test_geographic_dem_is_resampled_with_metre_cells(tmp_path: Path) -> None:
         step_lon, step_lat = ds.transform.a, -ds.transform.e
         centre_lon, centre_lat = ds.transform @ (ds.width / 2, ds.height / 2)
     # One cell's lengths at the centre latitude: the geodesic lengths of its sides.
-    _, _, dx = GEOD.inv(centre_lon - step_lon / 2, centre_lat, centre_lon + step_lon / 2, centre_lat)
-    _, _, dy = GEOD.inv(centre_lon, centre_lat - step_lat / 2, centre_lon, centre_lat + step_lat / 2)
+    lon0, lat0 = centre_lon, centre_lat
+    _, _, dx = GEOD.inv(lon0 - step_lon / 2, lat0, lon0 + step_lon / 2, lat0)
+    _, _, dy = GEOD.inv(lon0, lat0 - step_lat / 2, lon0, lat0 + step_lat / 2)
     assert (terrain.dx_m, terrain.dy_m) == pytest.approx((dx, dy), rel=1e-6)
     # From degrees, GDAL's warper lands within a few mm of the exact bilinear (1 mm rms).
     _assert_world_heights_match_dem(terrain, geographic, atol_m=0.01)
