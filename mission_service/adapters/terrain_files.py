@@ -40,6 +40,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
+from tokenize import TokenError
 from typing import IO, Any
 
 import numpy as np
@@ -48,6 +49,7 @@ import rasterio.errors
 import rasterio.warp
 from pyproj import CRS, Transformer
 from pyproj.exceptions import CRSError, ProjError
+from rasterio._err import CPLE_BaseError  # GDAL's errors (not in rasterio.errors)
 from rasterio.transform import Affine
 
 from mission_service.adapters.geodesy import WGS84, GeoFrame
@@ -171,7 +173,7 @@ def _npy_header(head: bytes) -> tuple[tuple[int, ...], bool, np.dtype[Any], int]
             )
         else:
             raise InputError(f"npy format version {version} is not read (only 1.0 and 2.0)")
-    except (ValueError, EOFError, SyntaxError, TypeError, struct.error) as err:
+    except (ValueError, EOFError, SyntaxError, TypeError, struct.error, TokenError) as err:
         raise InputError(f"not a .npy array ({_one_line(err)})") from None
     if dtype.hasobject or dtype.fields is not None or dtype.subdtype is not None:
         raise InputError(f"heights of dtype {dtype} are not plain numbers")
@@ -347,7 +349,7 @@ def _gdal_errors() -> Iterator[None]:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", rasterio.errors.NotGeoreferencedWarning)
             yield
-    except (rasterio.errors.RasterioError, CRSError, ProjError, OSError) as err:
+    except (rasterio.errors.RasterioError, CPLE_BaseError, CRSError, ProjError, OSError) as err:
         raise InputError(f"not a terrain raster GDAL reads ({_one_line(err)})") from None
     except (ValueError, MemoryError, OverflowError) as err:
         raise InputError(f"malformed raster ({_one_line(err)})") from None
@@ -362,6 +364,8 @@ def _read_raster(path: Path, max_cells: int, origin: GeoReference | None) -> _Gr
             raise InputError(f"raster band of type {ds.dtypes[0]} is not heights")
         crs = None if ds.crs is None else CRS.from_wkt(ds.crs.to_wkt())
         if crs is not None and (crs.is_geographic or crs.is_projected):
+            if ds.transform.is_identity:
+                raise InputError("raster has a CRS but no geotransform")
             return _resample(ds, crs, max_cells, origin)
         return _plain_raster(ds)
 
