@@ -289,6 +289,13 @@ DEFAULT_STREAMS_S: Mapping[int, float] = {
 }
 """Default telemetry: HEARTBEAT, SYS_STATUS 1 Hz; position 30 Hz, attitude 50 Hz, target 20 Hz."""
 
+GLOBAL_STREAMS_S: Mapping[int, float] = {
+    mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 0.1,
+    mavlink.MAVLINK_MSG_ID_HOME_POSITION: 1.0,
+    mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN: 1.0,
+}
+"""With a global origin: GLOBAL_POSITION_INT 10 Hz, HOME_POSITION and GPS_GLOBAL_ORIGIN 1 Hz."""
+
 
 @dataclass
 class _Param:

@@ -4,6 +4,10 @@ Positions are local to the autopilot's origin: ``--start X,Y[,Z]`` in ENU metres
 height above the origin; without Z, or with Z below the ground there, it rests on the ground).
 With ``--terrain PATH --home X,Y`` the origin is the terrain point ``home`` (world ENU) and the
 ground under local ``(n, e)`` is ``d = -(H(home + (e, n)) - H(home))``; else the ground is d = 0.
+``--origin LAT,LON,ALT_AMSL`` puts the origin on WGS84 (:mod:`sitl_stub.geodesy`): the stub then
+sends GPS_GLOBAL_ORIGIN, HOME_POSITION and GLOBAL_POSITION_INT. A georeferenced terrain (a
+raster with a CRS) needs ``--origin`` instead of ``--home``: its ground under local ``(n, e)`` is
+``d = ALT_AMSL - H(lat, lon)`` at the WGS84 point of ``(n, e)``.
 MAVLink 2 signing: ``--signing-key-file F`` (64 hex digits or 32 raw bytes) or
 ``--signing-key-env VAR`` (64 hex digits) signs everything sent and drops badly signed messages;
 ``--require-signing`` drops unsigned ones too. The key is never printed.
@@ -23,14 +27,14 @@ from types import FrameType
 
 import numpy as np
 
-from mission_service.adapters.signing import MAVLINK_KEY_BYTES, load_key
-from mission_service.adapters.terrain_files import load_terrain
-from mission_service.core.terrain import Terrain
-from mission_service.errors import InputError
 from sitl_stub.autopilot import Autopilot, AutopilotConfig, Flavour
 from sitl_stub.dynamics import GroundFn, QuadState, Simulator, flat_ground, quat_from_yaw
+from sitl_stub.errors import StubInputError
+from sitl_stub.geodesy import GlobalOrigin
 from sitl_stub.link import SitlLink
 from sitl_stub.params import VehicleParams
+from sitl_stub.signing import read_key
+from sitl_stub.terrain import DemTerrain, GridTerrain, read_terrain
 
 
 def _floats(flag: str, text: str, counts: tuple[int, ...]) -> tuple[float, ...]:
@@ -39,18 +43,49 @@ def _floats(flag: str, text: str, counts: tuple[int, ...]) -> tuple[float, ...]:
     except ValueError:
         values = ()
     if len(values) not in counts or not np.all(np.isfinite(values)):
-        raise InputError(f"{flag}: expected {' or '.join(map(str, counts))} numbers, got {text!r}")
+        raise StubInputError(
+            f"{flag}: expected {' or '.join(map(str, counts))} numbers, got {text!r}"
+        )
     return values
 
 
-def terrain_ground(terrain: Terrain, home_x_m: float, home_y_m: float) -> GroundFn:
+def terrain_ground(terrain: GridTerrain, home_x_m: float, home_y_m: float) -> GroundFn:
     """Local ground ``d(n, e) = -(H(home_x + e, home_y + n) - H(home))`` of a terrain."""
-    home_h = float(terrain.height_at(home_x_m, home_y_m))
+    home_h = terrain.height_at(home_x_m, home_y_m)
 
     def ground_down_m(north_m: float, east_m: float) -> float:
-        return home_h - float(terrain.height_at(home_x_m + east_m, home_y_m + north_m))
+        return home_h - terrain.height_at(home_x_m + east_m, home_y_m + north_m)
 
     return ground_down_m
+
+
+def dem_ground(dem: DemTerrain, origin: GlobalOrigin) -> GroundFn:
+    """Local ground ``d(n, e) = alt0 - H(lat, lon)`` of a DEM, at the WGS84 point of (n, e)."""
+
+    def ground_down_m(north_m: float, east_m: float) -> float:
+        lat, lon, _ = origin.global_from_local(north_m, east_m, 0.0)
+        return origin.alt_amsl_m - dem.height_at_wgs84(lat, lon)
+
+    return ground_down_m
+
+
+def _ground(args: argparse.Namespace, origin: GlobalOrigin | None) -> GroundFn:
+    if args.terrain is None:
+        return flat_ground
+    terrain = read_terrain(args.terrain)
+    if isinstance(terrain, DemTerrain):
+        if origin is None or args.home is not None:
+            raise StubInputError(
+                f"--terrain {args.terrain}: georeferenced: place the origin with --origin "
+                "LAT,LON,ALT_AMSL (not --home)"
+            )
+        return dem_ground(terrain, origin)
+    if args.home is None:
+        raise StubInputError("--terrain needs --home X,Y (the origin on the terrain)")
+    home_x, home_y = _floats("--home", args.home, (2,))
+    if not terrain.contains(home_x, home_y):
+        raise StubInputError(f"--home {args.home}: outside the terrain {args.terrain}")
+    return terrain_ground(terrain, home_x, home_y)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -67,8 +102,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--autopilot", choices=[f.value for f in Flavour], default="px4")
     p.add_argument("--hover-thrust", type=float, default=0.5)
     p.add_argument("--offboard-loss-s", type=float, default=1.0, help="PX4 COM_OF_LOSS_T")
-    p.add_argument("--terrain", type=Path, help=".npy/.npz terrain; needs --home")
+    p.add_argument("--terrain", type=Path, help=".npy/.npz/.asc/raster; needs --home or --origin")
     p.add_argument("--home", help="X,Y world ENU metres of the origin on the terrain")
+    p.add_argument(
+        "--origin", metavar="LAT,LON,ALT_AMSL", help="the origin on WGS84 (degrees, metres AMSL)"
+    )
     p.add_argument("--rate-hz", type=float, default=500.0, help="physics rate (>= 250)")
     p.add_argument("--speed", type=float, default=1.0, help="sim time per wall second")
     p.add_argument("--lockstep", action="store_true", help="advance only on SET_ATTITUDE_TARGET")
@@ -87,17 +125,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def build_link(args: argparse.Namespace) -> SitlLink:
-    """The simulator, autopilot and link the arguments describe; InputError on bad input."""
-    key = load_key(
-        args.signing_key_file,
-        args.signing_key_env,
-        os.environ,
-        labels=("--signing-key-file", "--signing-key-env"),
-        min_bytes=MAVLINK_KEY_BYTES,
-        exact=True,
-    )
+    """The simulator, autopilot and link the arguments describe; StubInputError on bad input."""
+    key = read_key(args.signing_key_file, args.signing_key_env, os.environ)
     if args.require_signing and key is None:
-        raise InputError("--require-signing needs --signing-key-file or --signing-key-env")
+        raise StubInputError("--require-signing needs --signing-key-file or --signing-key-env")
     wind = _floats("--wind", args.wind, (3,))
     try:
         params = VehicleParams(
@@ -106,21 +137,16 @@ def build_link(args: argparse.Namespace) -> SitlLink:
             wind_ned_m_s=(wind[0], wind[1], wind[2]),
             noise_m=args.noise_m,
         )
+        origin = None
+        if args.origin is not None:
+            origin = GlobalOrigin(*_floats("--origin", args.origin, (3,)))
     except ValueError as err:
-        raise InputError(str(err)) from None
-    ground: GroundFn = flat_ground
-    if args.terrain is not None:
-        if args.home is None:
-            raise InputError("--terrain needs --home X,Y (the origin on the terrain)")
-        home_x, home_y = _floats("--home", args.home, (2,))
-        terrain = load_terrain(args.terrain)
-        if not bool(terrain.contains(home_x, home_y)):
-            raise InputError(f"--home {args.home}: outside the terrain {args.terrain}")
-        ground = terrain_ground(terrain, home_x, home_y)
+        raise StubInputError(str(err)) from None
+    ground = _ground(args, origin)
     start = _floats("--start", args.start, (2, 3))
     height = start[2] if len(start) == 3 else -np.inf
     if not math.isfinite(args.yaw_deg):
-        raise InputError(f"--yaw-deg {args.yaw_deg}: must be finite")
+        raise StubInputError(f"--yaw-deg {args.yaw_deg}: must be finite")
     state = QuadState(
         position_ned_m=np.array([start[1], start[0], -height]),
         attitude_q=quat_from_yaw(math.radians(90.0 - args.yaw_deg)),
@@ -138,11 +164,12 @@ def build_link(args: argparse.Namespace) -> SitlLink:
             speed=args.speed,
             lockstep_rate_hz=args.lockstep_rate_hz if args.lockstep else None,
             log_path=args.log,
-            signing_key=None if key is None else key.value,
+            signing_key=key,
             require_signing=args.require_signing,
+            origin=origin,
         )
     except (ValueError, OSError) as err:
-        raise InputError(str(err)) from None
+        raise StubInputError(str(err)) from None
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -150,7 +177,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         link = build_link(args)
-    except InputError as err:
+    except StubInputError as err:
         print(f"sitl-stub: {err}", file=sys.stderr)
         return 2
 

@@ -5,10 +5,16 @@ global dialect state); garbage is counted (SYS_STATUS ``errors_comm``), never fa
 messages from the vehicle's own system id (any component) or a ground station (255) are obeyed;
 others are counted (``errors_count2``). Refused setpoints are in ``errors_count1``.
 
-MAVLink 2 signing (``signing_key``, 32 bytes): everything sent is signed; an incoming message
-with a bad signature (wrong key, tampered, replayed or stale timestamp) is dropped, and so is an
-unsigned one when ``require_signing``. Both are counted in SYS_STATUS ``errors_count3`` and
-:attr:`SitlLink.signature_counters`, never obeyed, and never latch the reply address.
+MAVLink 2 signing (``signing_key``, 32 bytes, :mod:`sitl_stub.signing`): everything sent is
+signed; an incoming message with a bad signature (wrong key, tampered, replayed or stale
+timestamp) is dropped, and so is an unsigned one when ``require_signing``. Both are counted in
+SYS_STATUS ``errors_count3`` and :attr:`SitlLink.signature_counters`, never obeyed, and never
+latch the reply address.
+
+A global origin (``origin``, :class:`sitl_stub.geodesy.GlobalOrigin`) adds GPS_GLOBAL_ORIGIN and
+HOME_POSITION (both the origin, local position 0) and GLOBAL_POSITION_INT (the local position
+and velocity on WGS84, :meth:`GlobalOrigin.global_from_local`) to the streams, each one also
+sent once on MAV_CMD_REQUEST_MESSAGE (after its COMMAND_ACK), like every other stream.
 
 Time: ``speed`` > 0 runs the fixed physics steps against the wall clock scaled by ``speed``
 (1 = real time). Lock-step (``lockstep_rate_hz`` set): physics only advances when told; every
@@ -30,6 +36,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from types import TracebackType
 from typing import IO, Any
@@ -37,14 +44,9 @@ from typing import IO, Any
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from mission_service.adapters.signing import (
-    SignatureCounters,
-    SignaturePolicy,
-    enable_signing,
-    is_signature_rejection,
-)
 from sitl_stub.autopilot import (
     DEFAULT_STREAMS_S,
+    GLOBAL_STREAMS_S,
     Autopilot,
     Control,
     Flavour,
@@ -52,6 +54,8 @@ from sitl_stub.autopilot import (
     px4_custom_mode,
 )
 from sitl_stub.dynamics import Simulator
+from sitl_stub.geodesy import GlobalOrigin
+from sitl_stub.signing import SignatureCounters, StubSigning, is_refused
 
 GCS_SYSTEM_ID = 255
 LOG_RATE_HZ = 50.0
@@ -125,6 +129,7 @@ class SitlLink:
         log_path: Path | None = None,
         signing_key: bytes | None = None,
         require_signing: bool = False,
+        origin: GlobalOrigin | None = None,
     ) -> None:
         if require_signing and signing_key is None:
             raise ValueError("--require-signing needs a signing key")
@@ -140,20 +145,20 @@ class SitlLink:
         self.lockstep_steps = (
             None if lockstep_rate_hz is None else max(1, round(sim.rate_hz / lockstep_rate_hz))
         )
-        self.schedule = StreamSchedule(DEFAULT_STREAMS_S)
+        streams = DEFAULT_STREAMS_S if origin is None else {**DEFAULT_STREAMS_S, **GLOBAL_STREAMS_S}
+        self.schedule = StreamSchedule(streams)
         self.parse_errors = 0
         self.foreign_messages = 0
         self._dt_s = 1.0 / sim.rate_hz
         self._tx = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
-        self._policy = SignaturePolicy(require_signing)
         self._rx = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=0)
         self._rx.robust_parsing = True
-        if signing_key is not None:
-            now = time.time()
-            enable_signing(self._tx, signing_key, unix_s=now, sign_outgoing=True, policy=None)
-            enable_signing(
-                self._rx, signing_key, unix_s=now, sign_outgoing=False, policy=self._policy
-            )
+        self._signing = (
+            None if signing_key is None else StubSigning(signing_key, require=require_signing)
+        )
+        if self._signing is not None:
+            self._signing.attach(self._tx, self._rx)
+        self._requested: list[int] = []
         self._control = Control(0.0, np.zeros(3), sim.state.attitude_q, 128)
         self._stop = threading.Event()
         self._running = False
@@ -184,6 +189,16 @@ class SitlLink:
             mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: self._attitude,
             mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET: self._attitude_target,
         }
+        if origin is not None:
+            self._senders[mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT] = partial(
+                self._global_position, origin
+            )
+            self._senders[mavlink.MAVLINK_MSG_ID_HOME_POSITION] = partial(
+                self._home_position, origin
+            )
+            self._senders[mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN] = partial(
+                self._gps_global_origin, origin
+            )
 
     # --- lifecycle ------------------------------------------------------------------------
 
@@ -290,8 +305,8 @@ class SitlLink:
 
     @property
     def signature_counters(self) -> SignatureCounters:
-        """Incoming messages the signing policy refused (or let through unsigned)."""
-        return self._policy.counters
+        """Incoming messages the signing rules refused (zeros without a key)."""
+        return SignatureCounters() if self._signing is None else self._signing.counters
 
     def _drop_buffered(self) -> None:
         """Drop the parser's buffered bytes; keep its signing state (stream timestamps:
@@ -320,7 +335,7 @@ class SitlLink:
         if self._rx.buf_len() > 0:  # a datagram ends inside a frame: drop the truncated tail
             self.parse_errors += 1
             self._drop_buffered()
-        kept = [m for m in msgs if not is_signature_rejection(m)]
+        kept = [m for m in msgs if not is_refused(m)]
         good = [m for m in kept if m.get_type() != "BAD_DATA"]
         self.parse_errors += len(kept) - len(good)
         return good
@@ -344,6 +359,8 @@ class SitlLink:
                 msg.command, result, target_system=src, target_component=msg.get_srcComponent()
             )
             self._send(ack)
+            while self._requested:
+                self._send(self._senders[self._requested.pop(0)]())
         elif kind == "SET_ATTITUDE_TARGET":
             rates = np.array([msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate])
             ap.attitude_target(t, msg.type_mask, np.array(msg.q), rates, msg.thrust)
@@ -387,6 +404,12 @@ class SitlLink:
         if cmd == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
             ok = self.schedule.set_interval(int(msg.param1), float(msg.param2))
             return int(mavlink.MAV_RESULT_ACCEPTED if ok else mavlink.MAV_RESULT_DENIED)
+        if cmd == mavlink.MAV_CMD_REQUEST_MESSAGE:
+            msg_id = int(msg.param1) if math.isfinite(msg.param1) else -1
+            if msg_id not in self._senders:
+                return int(mavlink.MAV_RESULT_DENIED)
+            self._requested.append(msg_id)
+            return int(mavlink.MAV_RESULT_ACCEPTED)
         return int(mavlink.MAV_RESULT_UNSUPPORTED)
 
     # --- sending --------------------------------------------------------------------------
@@ -417,7 +440,7 @@ class SitlLink:
         )
 
     def _sys_status(self) -> Any:
-        sig = self._policy.counters
+        sig = self.signature_counters
         return self._tx.sys_status_encode(
             0,
             0,
@@ -459,6 +482,39 @@ class SitlLink:
             r[1],
             r[2],
             c.thrust_norm,
+        )
+
+    def _global_position(self, origin: GlobalOrigin) -> Any:
+        state = self.sim.measured()
+        p, v = state.position_ned_m, state.velocity_ned_m_s
+        lat, lon, alt = origin.global_from_local(float(p[0]), float(p[1]), float(p[2]))
+        return self._tx.global_position_int_encode(
+            self._time_boot_ms,
+            round(lat * 1e7),
+            round(lon * 1e7),
+            round(alt * 1000.0),
+            round(-float(p[2]) * 1000.0),  # above home, which is the origin
+            *(int(np.clip(round(c * 100.0), -32767, 32767)) for c in v),
+            65535,  # heading unknown
+        )
+
+    def _home_position(self, o: GlobalOrigin) -> Any:
+        return self._tx.home_position_encode(
+            round(o.lat_deg * 1e7),
+            round(o.lon_deg * 1e7),
+            round(o.alt_amsl_m * 1000.0),
+            0.0,
+            0.0,
+            0.0,
+            [1.0, 0.0, 0.0, 0.0],
+            0.0,
+            0.0,
+            0.0,
+        )
+
+    def _gps_global_origin(self, o: GlobalOrigin) -> Any:
+        return self._tx.gps_global_origin_encode(
+            round(o.lat_deg * 1e7), round(o.lon_deg * 1e7), round(o.alt_amsl_m * 1000.0)
         )
 
     def _param_value(self, name: str) -> Any:

@@ -187,3 +187,62 @@ def test_the_checker_catches_each_kind(snippet: str) -> None:
 )
 def test_the_checker_accepts_pure_code(snippet: str) -> None:
     assert _problems(snippet) == []
+
+
+# ----------------------------------------------------------------------------- the stub
+
+STUB = CORE.parents[1] / "sitl_stub"
+STUB_MODULES = sorted(STUB.glob("*.py"))
+
+
+def _service_imports(source: str) -> list[str]:
+    """Every import of ``mission_service`` in a stub module: absolute, relative out of
+    ``sitl_stub`` (``from .. import``), or dynamic (``importlib``, ``__import__``)."""
+    found: list[str] = []
+    for node in ast.walk(ast.parse(source)):
+        names: list[str] = []
+        if isinstance(node, ast.Import):
+            names = [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            names = [node.module or ""] if node.level <= 1 else ["(out of sitl_stub)"]
+        elif isinstance(node, ast.Call) and _dotted(node.func) == "__import__":
+            names = ["__import__"]
+        found += [
+            f"line {node.lineno}: imports {n}"
+            for n in names
+            if n.split(".")[0]
+            in ("mission_service", "importlib", "__import__", "(out of sitl_stub)")
+        ]
+    return found
+
+
+def test_there_are_stub_modules() -> None:
+    assert {"autopilot", "cli", "dynamics", "link", "terrain", "signing", "geodesy"} <= {
+        m.stem for m in STUB_MODULES
+    }
+
+
+@pytest.mark.parametrize("module", STUB_MODULES, ids=lambda p: p.stem)
+def test_the_stub_imports_nothing_of_the_service(module: Path) -> None:
+    """The plant is independent: its terrain, signing and geodesy are its own."""
+    assert _service_imports(module.read_text(encoding="utf-8")) == []
+
+
+@pytest.mark.parametrize(
+    "snippet",
+    [
+        "from mission_service.adapters.signing import load_key",
+        "import mission_service.core.terrain",
+        "from mission_service import errors",
+        "def f():\n    from mission_service.errors import InputError",
+        "from .. import mission_service",
+        "import importlib\nm = importlib.import_module('mission_service')",
+        "m = __import__('mission_service')",
+    ],
+)
+def test_the_stub_checker_catches_service_imports(snippet: str) -> None:
+    assert _service_imports(snippet) != []
+
+
+def test_the_stub_checker_accepts_the_stubs_own_imports() -> None:
+    assert _service_imports("from sitl_stub.terrain import read_terrain\nfrom . import link") == []

@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from mission_service.core.terrain import Terrain
 from sitl_stub.cli import terrain_ground
 from sitl_stub.dynamics import QuadState, Simulator
 from sitl_stub.params import GRAVITY_M_S2, VehicleParams
+from sitl_stub.terrain import GridTerrain
 
 G = GRAVITY_M_S2
 
@@ -158,7 +158,7 @@ def test_noise_is_seeded_and_only_on_the_report() -> None:
 def test_terrain_ground_maps_home_to_the_local_origin() -> None:
     """On the plane ``H = 0.2 x - 0.1 y + 5`` with home (10, 20): ``d(n, e) = -(0.2 e - 0.1 n)``."""
     x, y = np.meshgrid(np.arange(40.0), np.arange(50.0))
-    terrain = Terrain(heights_m=0.2 * x - 0.1 * y + 5.0, dx_m=1.0, dy_m=1.0)
+    terrain = GridTerrain(0.2 * x - 0.1 * y + 5.0, 1.0, 1.0)
     ground = terrain_ground(terrain, 10.0, 20.0)
     for n, e in [(0.0, 0.0), (3.0, -4.5), (-7.25, 11.0)]:
         assert ground(n, e) == pytest.approx(-(0.2 * e - 0.1 * n), abs=1e-12)
