@@ -324,14 +324,16 @@ def _ascii_values(f: IO[bytes], count: int) -> FloatArray:
         if chunk:
             cut = max(text.rfind(b" "), text.rfind(b"\n"), text.rfind(b"\t"), text.rfind(b"\r"))
             text, tail = (text[: cut + 1], text[cut + 1 :]) if cut >= 0 else (b"", text)
-        tokens = text.split()
-        if n + len(tokens) > count:
-            raise InputError(f"ESRI ASCII grid holds more than the {count} values of its header")
         try:
-            out[n : n + len(tokens)] = np.array([float(t) for t in tokens], dtype=np.float64)
-        except ValueError as err:
+            with warnings.catch_warnings():
+                warnings.simplefilter("error", DeprecationWarning)  # numpy < 2.3: a bad token
+                values = np.fromstring(text.decode("ascii"), dtype=np.float64, sep=" ")
+        except (ValueError, DeprecationWarning, UnicodeDecodeError) as err:
             raise InputError(f"not an ESRI ASCII grid ({_one_line(err)})") from None
-        n += len(tokens)
+        if n + values.size > count:
+            raise InputError(f"ESRI ASCII grid holds more than the {count} values of its header")
+        out[n : n + values.size] = values
+        n += values.size
         if not chunk:
             break
     if n != count:
