@@ -391,33 +391,27 @@ def _load_or_input_error(path: Path) -> None:
     assert terrain.heights_m.ndim == 2
 
 
-@pytest.mark.parametrize("suffix", sorted(VALID))
+FUZZ_CASES = [(f"bytes{k}", k, _mutated(v)) for k, v in sorted(VALID.items())] + [
+    (f"structure{k}", k, v) for k, v in sorted(STRUCTURED.items())
+]
+"""Per loader: byte edits of a valid file, and files whose structure (header fields, members,
+shapes, dtypes, numbers) is drawn."""
+
+
+@pytest.mark.parametrize(
+    ("suffix", "files"), [c[1:] for c in FUZZ_CASES], ids=[c[0] for c in FUZZ_CASES]
+)
 @settings(
     max_examples=150,
     deadline=timedelta(seconds=5),
     suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow],
 )
 @given(data=st.data())
-def test_fuzzed_bytes_are_a_terrain_or_an_input_error(
-    tmp_path: Path, suffix: str, data: st.DataObject
+def test_fuzzed_files_are_a_terrain_or_an_input_error(
+    tmp_path: Path, suffix: str, files: st.SearchStrategy[bytes], data: st.DataObject
 ) -> None:
     path = tmp_path / f"fuzz{suffix}"
-    path.write_bytes(data.draw(_mutated(VALID[suffix])))
-    _load_or_input_error(path)
-
-
-@pytest.mark.parametrize("suffix", sorted(STRUCTURED))
-@settings(
-    max_examples=150,
-    deadline=timedelta(seconds=5),
-    suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow],
-)
-@given(data=st.data())
-def test_fuzzed_structure_is_a_terrain_or_an_input_error(
-    tmp_path: Path, suffix: str, data: st.DataObject
-) -> None:
-    path = tmp_path / f"fuzz{suffix}"
-    path.write_bytes(data.draw(STRUCTURED[suffix]))
+    path.write_bytes(data.draw(files))
     _load_or_input_error(path)
 
 

@@ -6,55 +6,23 @@ distance (``pyproj.Geod``)."""
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
-import rasterio
-import rasterio.warp
-from pyproj import Geod, Transformer
-from scipy.interpolate import RegularGridInterpolator
+from pyproj import Geod
 
 from mission_service.adapters.terrain_files import BUNDLED_GEO_TERRAIN
 from mission_service.cli import main
+from tests.faults.test_bad_files import _cli
+from tests.unit.test_georeferenced import dem_sampler, to_epsg4326
 
 GEOD = Geod(ellps="WGS84")
 START = "46.4989628,11.6001029"
 GOAL = "46.4997545,11.6013796"
 ZONE = (46.4993, 11.6007, 15.0)
 CLEARANCE_M = 2.5
-
-
-def _as_epsg4326(out: Path) -> Path:
-    """The bundled DEM warped by GDAL into a geographic raster of about the same resolution."""
-    with rasterio.open(BUNDLED_GEO_TERRAIN) as src:
-        transform, width, height = rasterio.warp.calculate_default_transform(
-            src.crs, "EPSG:4326", src.width, src.height, *src.bounds
-        )
-        profile = {**src.profile, "crs": "EPSG:4326", "transform": transform}
-        with rasterio.open(out, "w", **{**profile, "width": width, "height": height}) as dst:
-            rasterio.warp.reproject(
-                rasterio.band(src, 1),
-                rasterio.band(dst, 1),
-                resampling=rasterio.warp.Resampling.bilinear,
-            )
-    return out
-
-
-def _bundled_dem_at(lat: Any, lon: Any) -> Any:
-    """The bundled UTM DEM sampled in its own grid (bilinear between pixel centres)."""
-    with rasterio.open(BUNDLED_GEO_TERRAIN) as ds:
-        rows = ds.read(1).astype(np.float64)
-        inverse, crs = ~ds.transform, ds.crs
-    interp = RegularGridInterpolator(
-        (np.arange(rows.shape[0]) + 0.5, np.arange(rows.shape[1]) + 0.5), rows
-    )
-    east, north = Transformer.from_crs("EPSG:4326", crs, always_xy=True).transform(lon, lat)
-    col, row = inverse @ (np.asarray(east), np.asarray(north))
-    return interp(np.c_[row, col])
 
 
 def _plan(tmp_path: Path, terrain: Path, name: str) -> tuple[dict[str, Any], dict[str, Any]]:
@@ -86,7 +54,7 @@ def _plan(tmp_path: Path, terrain: Path, name: str) -> tuple[dict[str, Any], dic
 @pytest.fixture(scope="module")
 def plans(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[Any, Any]]:
     tmp = tmp_path_factory.mktemp("wgs84")
-    geographic = _as_epsg4326(tmp / "dem_4326.tif")
+    geographic = to_epsg4326(BUNDLED_GEO_TERRAIN, tmp / "dem_4326.tif")
     return {
         "utm": _plan(tmp, BUNDLED_GEO_TERRAIN, "utm"),
         "epsg4326": _plan(tmp, geographic, "epsg4326"),
@@ -105,7 +73,7 @@ def test_waypoint_altitudes_are_the_dem_plus_clearance(plans: dict[str, Any], wh
     wgs84 = np.array(doc["waypoints_wgs84"])
     assert len(wgs84) == len(doc["waypoints"])
     np.testing.assert_array_equal(wgs84[:, 2], np.array(doc["waypoints"])[:, 2])  # z is AMSL
-    dem = _bundled_dem_at(wgs84[:, 0], wgs84[:, 1])
+    dem = dem_sampler(BUNDLED_GEO_TERRAIN)(wgs84[:, 0], wgs84[:, 1])
     np.testing.assert_allclose(wgs84[:, 2], dem + CLEARANCE_M, atol=0.3)
 
 
@@ -145,16 +113,6 @@ def test_geojson_is_rfc_7946(plans: dict[str, Any]) -> None:
     lons, lats = np.array(ring)[:, 0], np.array(ring)[:, 1]
     _, _, dist = GEOD.inv(np.full(len(ring), lon), np.full(len(ring), lat), lons, lats)
     np.testing.assert_allclose(dist, radius, atol=0.01)
-
-
-def _cli(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "mission_service", *args],
-        capture_output=True,
-        text=True,
-        timeout=60,
-        check=False,
-    )
 
 
 def test_wgs84_needs_a_georeferenced_world(tmp_path: Path) -> None:

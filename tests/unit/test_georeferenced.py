@@ -147,7 +147,7 @@ def _utm_dem(tmp_path: Path, *, nodata_hole: bool = False) -> tuple[Path, NDArra
     return path, heights
 
 
-def _dem_sampler(path: Path) -> Any:
+def dem_sampler(path: Path) -> Any:
     """``f(lat, lon) -> height``: the DEM file's own grid, bilinear between pixel centres."""
     with rasterio.open(path) as ds:
         rows = ds.read(1).astype(np.float64)
@@ -177,7 +177,7 @@ def _assert_world_heights_match_dem(terrain: Any, dem: Path, atol_m: float) -> i
         f"+proj=aeqd +lat_0={terrain.geo.lat_deg} +lon_0={terrain.geo.lon_deg} +ellps=WGS84"
     )
     lon, lat = Transformer.from_crs(aeqd, "EPSG:4326", always_xy=True).transform(x, y)
-    expected = _dem_sampler(dem)(lat, lon)
+    expected = dem_sampler(dem)(lat, lon)
     inside = np.isfinite(expected)
     assert inside.mean() > 0.97  # the few others sit in the outer half-pixel of the raster
     np.testing.assert_allclose(terrain.heights_m[iy, ix][inside], expected[inside], atol=atol_m)
@@ -216,7 +216,7 @@ def test_nodata_stays_impassable_after_resampling(tmp_path: Path) -> None:
 
 def test_geographic_dem_is_resampled_with_metre_cells(tmp_path: Path) -> None:
     utm, _ = _utm_dem(tmp_path)
-    geographic = _to_epsg4326(utm, tmp_path / "geo.tif")
+    geographic = to_epsg4326(utm, tmp_path / "geo.tif")
     terrain = load_terrain(geographic)
     with rasterio.open(geographic) as ds:
         step_lon, step_lat = ds.transform.a, -ds.transform.e
@@ -230,7 +230,7 @@ def test_geographic_dem_is_resampled_with_metre_cells(tmp_path: Path) -> None:
     _assert_world_heights_match_dem(terrain, geographic, atol_m=0.01)
 
 
-def _to_epsg4326(src_path: Path, out: Path) -> Path:
+def to_epsg4326(src_path: Path, out: Path) -> Path:
     """The same DEM as a geographic raster, warped by GDAL at about the same resolution."""
     with rasterio.open(src_path) as src:
         transform, width, height = rasterio.warp.calculate_default_transform(
@@ -289,7 +289,7 @@ def test_origin_georeferences_a_numpy_terrain_and_moves_a_dems(tmp_path: Path) -
     moved = load_terrain(path, origin=GeoReference(float(inner[0]), float(inner[1])))
     assert moved.nx < whole.nx and moved.ny < whole.ny
     assert float(moved.heights_m[0, 0]) == pytest.approx(
-        float(_dem_sampler(path)(*inner)[0]), abs=0.02
+        float(dem_sampler(path)(*inner)[0]), abs=0.02
     )
     _assert_world_heights_match_dem(moved, path, atol_m=1e-3)
     with pytest.raises(InputError, match="georeferenced"):
