@@ -420,3 +420,16 @@ def test_valid_fuzz_seeds_load(tmp_path: Path) -> None:
         path = tmp_path / f"seed{suffix}"
         path.write_bytes(content)
         assert load_terrain(path).valid.sum() >= 5
+
+
+def test_config_max_cells_reaches_the_loader(tmp_path: Path) -> None:
+    from mission_service.config import config_from_mapping
+    from mission_service.mission_setup import load_mission
+
+    np.savez(tmp_path / "t.npz", elevation=np.zeros((20, 20)))
+    mission = {"terrain": str(tmp_path / "t.npz"), "start": [1, 1], "goal": [5, 5]}
+    with pytest.raises(InputError, match="exceeds max_cells = 399"):
+        load_mission(config_from_mapping({"mission": {**mission, "max_cells": 399}}))
+    assert load_mission(config_from_mapping({"mission": mission})).terrain.nx == 20
+    with pytest.raises(InputError, match="max_cells"):
+        config_from_mapping({"mission": {**mission, "max_cells": 3}})
