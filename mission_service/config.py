@@ -12,13 +12,21 @@ import os
 import tomllib
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Discriminator,
+    Field,
+    Tag,
+    ValidationError,
+    model_validator,
+)
 
 from mission_service.errors import InputError
 from mission_service.text_files import read_text
-from mission_service.types import GRAVITY_M_S2
+from mission_service.types import DEFAULT_MAX_CELLS, GRAVITY_M_S2
 
 ENV_PREFIX = "MISSION_"
 
@@ -38,16 +46,55 @@ class VehicleConfig(_Section):
     """Normalised thrust (0..1) that holds the vehicle in hover."""
 
 
+class GeoPoint(_Section):
+    """A WGS84 position in a config: ``{lat = .., lon = ..}`` in degrees."""
+
+    lat: float = Field(ge=-90.0, le=90.0)
+    lon: float = Field(ge=-180.0, le=180.0)
+
+
+def _position_kind(value: Any) -> str:
+    return "lat_lon" if isinstance(value, dict | GeoPoint) else "xy"
+
+
+WorldOrGeo = Annotated[
+    Annotated[GeoPoint, Tag("lat_lon")] | Annotated[tuple[float, float], Tag("xy")],
+    Discriminator(_position_kind),
+]
+"""A horizontal position as written: world ``[x, y]`` metres or ``{lat, lon}`` degrees."""
+
+
+def _world_xy(value: WorldOrGeo, name: str) -> tuple[float, float]:
+    if isinstance(value, GeoPoint):
+        raise InputError(
+            f"mission.{name} is given as lat/lon: read it from mission_setup.load_mission(cfg)"
+        )
+    return value
+
+
 class MissionConfig(_Section):
-    """``[mission]``: where to fly and how."""
+    """``[mission]``: where to fly and how.
+
+    ``start``, ``goal`` and ``home`` are written as world ``[x, y]`` or as ``{lat, lon}``
+    (``*_given`` hold them as written); :func:`mission_setup.load_mission` resolves lat/lon to
+    world metres, and the properties ``start``, ``goal``, ``home`` and ``home_xy`` give world
+    ``(x, y)`` tuples from then on.
+    """
+
+    model_config = ConfigDict(serialize_by_alias=True)
 
     terrain: Path | None = None
     obstacles: Path | None = None
-    start: tuple[float, float] = (5.0, 5.0)
-    goal: tuple[float, float] | None = (45.0, 45.0)
+    origin: GeoPoint | None = None
+    """Georeferences a terrain without a CRS (the centre of its south-west cell), or moves the
+    world origin of one with a CRS."""
+    max_cells: int = Field(default=DEFAULT_MAX_CELLS, ge=4, le=1 << 30)
+    """The largest terrain loaded, in cells (checked from the file's header)."""
+    start_given: WorldOrGeo = Field(default=(5.0, 5.0), alias="start")
+    goal_given: WorldOrGeo | None = Field(default=(45.0, 45.0), alias="goal")
     """Flown at start-up (mission id ``startup``); None: the service waits for commands."""
-    home: tuple[float, float] | None = None
-    """World (x, y) of the autopilot's local origin; default: the start."""
+    home_given: WorldOrGeo | None = Field(default=None, alias="home")
+    """The autopilot's local origin; default: the start."""
     alpha: float = Field(default=2.0, ge=0.0)
     speed_m_s: float = Field(default=2.0, gt=0.0, le=15.0)
     clearance_m: float = Field(default=2.0, ge=0.0)
@@ -61,9 +108,25 @@ class MissionConfig(_Section):
     vehicle and restarts the planner worker."""
 
     @property
+    def start(self) -> tuple[float, float]:
+        """World (x, y) of the start."""
+        return _world_xy(self.start_given, "start")
+
+    @property
+    def goal(self) -> tuple[float, float] | None:
+        """World (x, y) of the goal (None: no mission at start-up)."""
+        return None if self.goal_given is None else _world_xy(self.goal_given, "goal")
+
+    @property
+    def home(self) -> tuple[float, float] | None:
+        """World (x, y) of the autopilot's local origin as configured (None: the start)."""
+        return None if self.home_given is None else _world_xy(self.home_given, "home")
+
+    @property
     def home_xy(self) -> tuple[float, float]:
         """The world point of the autopilot's local origin."""
-        return self.home if self.home is not None else self.start
+        home = self.home
+        return home if home is not None else self.start
 
 
 class MpcConfig(_Section):
@@ -169,9 +232,13 @@ def _first_line(err: BaseException) -> str:
     return (str(err).splitlines() or [type(err).__name__])[0][:200]
 
 
+_POSITION_TAGS = frozenset({"xy", "lat_lon"})
+"""The discriminator tags of a position (not part of the field's name in an error)."""
+
+
 def _format_error(err: ValidationError, source: str) -> str:
     first = err.errors()[0]
-    loc = ".".join(str(p) for p in first["loc"]) or "(top level)"
+    loc = ".".join(str(p) for p in first["loc"] if p not in _POSITION_TAGS) or "(top level)"
     msg = first["msg"]
     if first["type"] == "extra_forbidden":
         msg = "unknown key"

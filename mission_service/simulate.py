@@ -253,6 +253,7 @@ def run_offline(
     """Fly the configured mission offline (module docstring); with ``log_path`` and
     ``summary_path`` the flight log and the summary are written as ``run`` writes them."""
     setup = load_mission(cfg)
+    cfg = setup.cfg  # lat/lon positions resolved to world metres
     routes = RouteCache(setup.terrain, setup.route)
     p0, path = _first_reference_point(setup, routes)
     if from_ground:

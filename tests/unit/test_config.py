@@ -187,6 +187,8 @@ def _float_fields() -> list[tuple[str, str, Any]]:
             options = typing.get_args(annotation) if union else (annotation,)
             if float in options:  # float, float | None
                 out += [(section, name, math.nan), (section, name, math.inf)]
+            if field_info.alias in ("start", "goal", "home"):  # world [x, y] or {lat, lon}
+                out.append((section, field_info.alias, [math.nan, 1.0]))
             for option in options:
                 items = typing.get_args(option)
                 if typing.get_origin(option) is tuple and items and all(a is float for a in items):
