@@ -18,6 +18,7 @@ from mission_service.errors import InputError
 from mission_service.types import DEFAULT_MAX_CELLS
 
 EXIT_INPUT = 2
+EXIT_REFUSED = 3
 MAX_GENERATED_CELLS = 4096
 """Largest ``terrain generate --size`` (its spectral synthesis holds n^2 complex numbers)."""
 
@@ -260,6 +261,62 @@ def _cmd_threat_remove(args: argparse.Namespace) -> int:
     return 0
 
 
+def _service_config(args: argparse.Namespace) -> tuple[Any, str]:
+    """The ``[zenoh]`` section and the vehicle id a ``command``/``status`` talks to."""
+    from mission_service.config import Config, load_config
+
+    cfg = load_config(Path(args.config)) if args.config else Config()
+    return cfg.zenoh, args.vehicle or cfg.vehicle.id
+
+
+def _cmd_command(args: argparse.Namespace) -> int:
+    from mission_service.adapters.zenoh_bus import send_command
+
+    zenoh_cfg, vehicle = _service_config(args)
+    body: dict[str, Any] = {"command": args.command_name}
+    if args.command_name == "fly":
+        a, b = _floats(args.goal, 2, 2, "--goal")
+        body["goal"] = {"lat": a, "lon": b} if args.wgs84 else [a, b]
+        for name in ("speed_m_s", "alpha", "mission_id"):
+            value = getattr(args, name)
+            if value is not None:
+                body[name] = value
+    reply = send_command(zenoh_cfg, vehicle, body)
+    accepted = bool(reply.get("accepted"))
+    mission = reply.get("mission_id")
+    if accepted:
+        print(f"{args.command_name}: accepted" + (f" (mission {mission})" if mission else ""))
+        return 0
+    print(f"{args.command_name}: refused: {reply.get('reason', '')}")
+    return EXIT_REFUSED
+
+
+def _format_status(doc: dict[str, Any]) -> str:
+    """The status document as a short readable table."""
+    m = doc.get("mission") or {}
+    goal = m.get("goal")
+    rows = [
+        ("vehicle", doc.get("vehicle")),
+        ("state", f"{m.get('state')} (stage {doc.get('stage')}, phase {doc.get('phase')})"),
+        ("mission", m.get("id") or "-"),
+        ("goal", "-" if goal is None else f"({goal[0]:.1f}, {goal[1]:.1f})"),
+        ("remaining", f"{m.get('remaining_m', 0.0):.1f} m, eta {m.get('eta_s', 0.0):.1f} s"),
+        ("plan version", doc.get("plan_version")),
+        ("blocked", doc.get("blocked")),
+        ("active threats", ", ".join(doc.get("active_threats") or []) or "-"),
+    ]
+    return "\n".join(f"{k:<15} {v}" for k, v in rows)
+
+
+def _cmd_status(args: argparse.Namespace) -> int:
+    from mission_service.adapters.zenoh_bus import query_status
+
+    zenoh_cfg, vehicle = _service_config(args)
+    doc = query_status(zenoh_cfg, vehicle)
+    print(json.dumps(doc) if args.json else _format_status(doc))
+    return 0
+
+
 def _cmd_report(args: argparse.Namespace) -> int:
     from mission_service.report import write_guidance_figures, write_report
 
@@ -340,6 +397,32 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("id")
     tr.add_argument("--config")
     tr.set_defaults(func=_cmd_threat_remove)
+
+    c = sub.add_parser("command", help="send one operator command over Zenoh")
+    csub = c.add_subparsers(dest="command_name", required=True, parser_class=_Parser)
+    for name, text in (
+        ("fly", "fly to a goal: a new mission on the ground, a new goal in the air"),
+        ("hold", "brake to a hover where the vehicle is"),
+        ("resume", "go on to the goal after a hold"),
+        ("land", "land here and disarm"),
+        ("return", "fly back to the take-off point and land"),
+    ):
+        cp = csub.add_parser(name, help=text)
+        cp.add_argument("--config")
+        cp.add_argument("--vehicle", help="vehicle id (default: the config's [vehicle] id)")
+        if name == "fly":
+            cp.add_argument("--goal", required=True, help="X,Y world metres (--wgs84: LAT,LON)")
+            cp.add_argument("--wgs84", action="store_true", help="--goal in LAT,LON degrees")
+            cp.add_argument("--speed-m-s", type=float)
+            cp.add_argument("--alpha", type=float)
+            cp.add_argument("--mission-id")
+        cp.set_defaults(func=_cmd_command)
+
+    st = sub.add_parser("status", help="the vehicle's status")
+    st.add_argument("--json", action="store_true", help="the status document as JSON")
+    st.add_argument("--config")
+    st.add_argument("--vehicle", help="vehicle id (default: the config's [vehicle] id)")
+    st.set_defaults(func=_cmd_status)
 
     r = sub.add_parser("report", help="plots of a flight log")
     r.add_argument("log")

@@ -158,6 +158,9 @@ class MavlinkConfig(_Section):
     """A telemetry gap shorter than this is bridged on the model's prediction."""
     link_loss_s: float = Field(default=0.5, gt=0.0)
     """A gap longer than this stops the setpoint stream (the autopilot's failsafe takes over)."""
+    take_over_airborne: bool = False
+    """A vehicle found armed and in the air at start-up: exit 3 leaving its mode alone (False), or
+    take control where it is, hold there and replan from there (True)."""
     resume_after_link_loss: bool = False
     """When the link returns: re-enter offboard and resume from where the vehicle is (True) or
     stay passive (False)."""

@@ -21,13 +21,14 @@ from __future__ import annotations
 import gc
 import logging
 import math
+import os
 import queue
 import signal
 import sys
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from types import FrameType
@@ -47,7 +48,8 @@ from mission_service.adapters.flight_log import FlightRecorder, check_writable, 
 from mission_service.adapters.mavlink_codec import set_attitude_target_rates
 from mission_service.adapters.mavlink_udp import UdpMavlink
 from mission_service.adapters.message_auth import RejectionLog
-from mission_service.adapters.zenoh_bus import ZenohBus
+from mission_service.adapters.systemd import Notifier
+from mission_service.adapters.zenoh_bus import CommandRequest, ZenohBus
 from mission_service.clock import Clock, SystemClock
 from mission_service.core.airspace import ThreatDesk, ZoneChange
 from mission_service.core.controller import FlightController
@@ -56,16 +58,22 @@ from mission_service.core.director_io import (
     CommandReply,
     DirectorEvent,
     Fly,
+    Hold,
+    Land,
     PlanAdopted,
     PlanAnswer,
     PlannerFailed,
     PlannerReady,
+    Resume,
+    Return,
     Stop,
+    TakeOver,
     TickResult,
     ZonesChanged,
 )
 from mission_service.core.flight_director import FlightDirector
 from mission_service.core.metrics import ReplanRecord, ThreatRecord
+from mission_service.core.operator import FlyCommand, SimpleCommand, parse_command
 from mission_service.core.planning import PlanRequest
 from mission_service.core.threats import Rejection, check_removal, parse_threat
 from mission_service.core.vehicle import Tick, VehicleRequest, VehicleRequestDone
@@ -79,6 +87,7 @@ EXIT_OK = 0
 EXIT_INPUT = 2
 EXIT_MISSION_ENDED = 3
 STARTUP_MISSION_ID = "startup"
+STARTUP_COMMAND_ID = 1
 TELEMETRY_RATE_HZ = 50.0
 PARAM_TIMEOUT_S = 1.0
 GUID_OPTIONS_THRUST_BIT = 8
@@ -90,6 +99,12 @@ SUPERVISOR_FAST_S = 0.002
 STATE_PERIOD_S = 0.1
 PLAN_PERIOD_S = 1.0
 STATUS_PERIOD_S = 0.2
+COMMAND_REPLY_S = 0.95
+"""An operator command is answered within this (INTERFACE.md: within 1 s)."""
+STARTUP_STATE_WAIT_S = 5.0
+"""How long start-up waits for the director's first view of the vehicle (the airborne rule)."""
+LOOP_HEALTHY_S = 0.5
+"""The control loop is healthy (the systemd watchdog is fed) while it ticked this recently."""
 STOP_WAIT_S = 10.0
 """How long a stop waits for the director to hand the vehicle over before closing anyway."""
 GIL_SWITCH_INTERVAL_S = 0.0005
@@ -159,6 +174,8 @@ class ControlLoop:
         self.commands: queue.SimpleQueue[Command] = queue.SimpleQueue()
         self.outbox: queue.SimpleQueue[Outgoing] = queue.SimpleQueue()
         self.stats = LoopStats()
+        self.last_tick_s = -math.inf
+        """When the last tick finished (the clock's monotonic time)."""
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="control-loop", daemon=True)
 
@@ -201,6 +218,7 @@ class ControlLoop:
                 self.stats.errors += 1
                 log.exception("control step failed")
             self.stats.ticks += 1
+            self.last_tick_s = clock.monotonic()
 
     def _tick(self, now: float) -> None:
         tel = self.link.snapshot()
@@ -278,6 +296,8 @@ class MissionService:
         progress: Callable[[str], None] | None = None,
         controller_factory: Callable[[MissionSetup], FlightController] | None = None,
         worker_factory: Callable[..., PlannerWorker] = PlannerWorker,
+        mission_dir: Callable[[str], Path] | None = None,
+        environ: Mapping[str, str] | None = None,
     ) -> None:
         self.setup = setup
         self.cfg = setup.cfg
@@ -306,6 +326,12 @@ class MissionService:
         self._plan_outstanding = False
         self._log_phase = ""
         self._exit: int | None = None
+        self._mission_dir_of = mission_dir
+        self._notifier = Notifier(os.environ if environ is None else environ)
+        self._commands: dict[int, tuple[CommandRequest, float]] = {}
+        """Operator commands handed to the director, by command id, with their deadlines."""
+        self._next_command_id = STARTUP_COMMAND_ID + 1
+        self._missions_made = 0
 
     # -- helpers --------------------------------------------------------------------------------
     def now(self) -> float:
@@ -437,21 +463,26 @@ class MissionService:
         self.loop = loop
         self._commander = Commander(link, flavour, loop.commands)
         loop.start()
+        self._notifier.notify("READY=1")
+        self._say("link and sessions up")
+        self._airborne_rule(loop)
         goal = self.cfg.mission.goal
         if goal is not None:
-            self._submit(Fly(goal, STARTUP_MISSION_ID, command_id=1))
+            self._submit(Fly(goal, STARTUP_MISSION_ID, command_id=STARTUP_COMMAND_ID))
         stop_sent_at: float | None = None
-        last_state = last_plan = last_status = -math.inf
+        last_state = last_plan = last_status = last_ping = -math.inf
         while self._exit is None:
             now = self.clock.monotonic()
             if self._stop_requested.is_set() and stop_sent_at is None:
                 stop_sent_at = now
+                self._notifier.notify("STOPPING=1")
                 self._submit(Stop())
             if stop_sent_at is not None and now - stop_sent_at > STOP_WAIT_S:
                 self._say("stop: the control loop did not hand over in time")
                 return EXIT_OK
             self._drain(loop)
             self._drain_threats()
+            self._drain_commands(now)
             self._poll_worker()
             if now - last_status >= STATUS_PERIOD_S:
                 last_status = now
@@ -463,11 +494,96 @@ class MissionService:
             if now - last_plan >= PLAN_PERIOD_S and self.plans:
                 last_plan = now
                 self.bus.publish_plan(self.plans[-1])
+            ping = self._notifier.watchdog_interval_s
+            if ping is not None and now - last_ping >= 0.5 * ping and self._loop_healthy(now):
+                last_ping = now
+                self._notifier.notify("WATCHDOG=1")
             if self._exit is not None:
                 break
-            wait = SUPERVISOR_FAST_S if self._plan_outstanding else SUPERVISOR_TICK_S
-            self.bus.wait_for_threats(wait)
+            wait = (
+                SUPERVISOR_FAST_S
+                if self._plan_outstanding or self._commands
+                else (SUPERVISOR_TICK_S)
+            )
+            self.bus.wait_for_input(wait)
         return self._exit
+
+    def _loop_healthy(self, now: float) -> bool:
+        """The loop thread runs and ticked within ``LOOP_HEALTHY_S`` (a stuck step stops the
+        systemd watchdog's pings, so that systemd restarts the service)."""
+        loop = self.loop
+        return loop is not None and loop.alive and now - loop.last_tick_s <= LOOP_HEALTHY_S
+
+    def _airborne_rule(self, loop: ControlLoop) -> None:
+        """A vehicle armed and in the air at start-up is never taken off or flown to the start:
+        take it over where it is (``take_over_airborne``) or exit 3 leaving its mode alone."""
+        deadline = self.clock.monotonic() + STARTUP_STATE_WAIT_S
+        while self.last is None or self.last.status.position_m is None:
+            if self.clock.monotonic() > deadline:
+                return  # no telemetry yet: the director refuses a mission until it comes
+            self._drain(loop)
+            self.clock.sleep(0.02)
+        if not self.last.status.airborne:
+            return
+        if not self.cfg.mavlink.take_over_airborne:
+            raise MissionEndedError(
+                "the vehicle is armed and in the air; [mavlink] take_over_airborne is false: "
+                "its autopilot keeps it (mode left as it is)"
+            )
+        self._event_dict("taking_over_airborne")
+        self._submit(TakeOver())
+
+    # -- operator commands ----------------------------------------------------------------------
+    def _new_mission_id(self) -> str:
+        self._missions_made += 1
+        stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime(self.clock.wall()))
+        return f"m{self._missions_made}-{stamp}"
+
+    def _drain_commands(self, now: float) -> None:
+        """Operator commands from the bus to the director; each answered within a second."""
+        assert self.bus is not None
+        for request in self.bus.drain_commands():
+            parsed = parse_command(request.body)
+            if isinstance(parsed, Rejection):
+                request.answer(_refusal(f"{parsed.reason}: {parsed.detail}"))
+                continue
+            command = self._director_command(parsed, request)
+            if command is None:
+                continue
+            self._commands[command.command_id] = (request, request.received_s + COMMAND_REPLY_S)
+            self._submit(command)
+        for command_id, (request, deadline) in list(self._commands.items()):
+            if now > deadline:
+                request.answer(_refusal("no answer within 1 s"))
+                del self._commands[command_id]
+
+    def _director_command(
+        self, parsed: FlyCommand | SimpleCommand, request: CommandRequest
+    ) -> Fly | Hold | Resume | Land | Return | None:
+        """The director's command for a valid operator command (None when refused here)."""
+        command_id = self._next_command_id
+        self._next_command_id += 1
+        if isinstance(parsed, FlyCommand):
+            goal = parsed.goal
+            if isinstance(goal, list):
+                goal_xy = (float(goal[0]), float(goal[1]))
+            elif self.setup.geo is None:
+                request.answer(
+                    _refusal("goal given as lat/lon, but the world is not georeferenced")
+                )
+                return None
+            else:
+                x, y = self.setup.geo.to_world(goal.lat, goal.lon)
+                goal_xy = (float(x), float(y))
+            mission_id = parsed.mission_id or self._new_mission_id()
+            return Fly(goal_xy, mission_id, parsed.speed_m_s, parsed.alpha, command_id)
+        kinds: dict[str, type[Hold | Resume | Land | Return]] = {
+            "hold": Hold,
+            "resume": Resume,
+            "land": Land,
+            "return": Return,
+        }
+        return kinds[parsed.command](command_id)
 
     # -- what the loop said ---------------------------------------------------------------------
     def _drain(self, loop: ControlLoop) -> None:
@@ -515,7 +631,12 @@ class MissionService:
 
     def _reply(self, reply: CommandReply) -> None:
         self._replies[reply.command_id] = reply
-        if reply.command_id == 1 and not reply.accepted:  # the configured mission
+        pending = self._commands.pop(reply.command_id, None)
+        if pending is not None:
+            pending[0].answer(
+                {"accepted": reply.accepted, "mission_id": reply.mission_id, "reason": reply.reason}
+            )
+        if reply.command_id == STARTUP_COMMAND_ID and not reply.accepted:
             print(
                 f"mission-service: the configured mission is refused: {reply.reason}",
                 file=sys.stderr,
@@ -578,6 +699,8 @@ class MissionService:
 
     # -- recorders ------------------------------------------------------------------------------
     def _mission_dir(self, mission_id: str) -> Path:
+        if self._mission_dir_of is not None:
+            return self._mission_dir_of(mission_id)
         return self.out_dir / mission_id if self.stay else self.out_dir
 
     def _open_recorder(self, mission_id: str) -> None:
@@ -759,6 +882,10 @@ class MissionService:
         if loop is not None:
             loop.stop()
             self._drain(loop)
+        for request, _ in self._commands.values():
+            request.answer(_refusal("the service is stopping"))
+        self._commands.clear()
+        self._notifier.close()
         self._refresh_snapshot()
         for mission_id in list(self._recorders):
             self._close_recorder(mission_id)
@@ -770,6 +897,10 @@ class MissionService:
                     closer.close()
                 except Exception:  # shutting down: one failure must not keep the others open
                     log.exception("closing %s failed", type(closer).__name__)
+
+
+def _refusal(reason: str) -> dict[str, Any]:
+    return {"accepted": False, "mission_id": None, "reason": reason}
 
 
 def install_signal_handlers(service: MissionService) -> None:

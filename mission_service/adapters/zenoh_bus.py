@@ -45,11 +45,13 @@ error reply ``rate limited`` and are counted (:meth:`ZenohBus.status_stats`).
 
 from __future__ import annotations
 
+import contextlib
 import ipaddress
 import json
 import logging
 import math
 import os
+import queue
 import threading
 import time
 from collections.abc import Callable, Iterable, Mapping
@@ -77,6 +79,7 @@ from mission_service.core.signed import (
     SIGNATURE_FIELDS,
     Operation,
     Rejection,
+    decode_object,
 )
 from mission_service.core.threats import MAX_PAYLOAD_BYTES, ThreatReport, check_report
 from mission_service.errors import InputError
@@ -289,7 +292,9 @@ class ThreatInbox:
     key always replaces it (the key then counts for its new sender).
     """
 
-    def __init__(self, max_keys: int = DEFAULT_MAX_KEYS) -> None:
+    def __init__(
+        self, max_keys: int = DEFAULT_MAX_KEYS, arrived: threading.Event | None = None
+    ) -> None:
         if max_keys < 1:
             raise ValueError("max_keys must be at least 1")
         self._max_keys = max_keys
@@ -298,7 +303,9 @@ class ThreatInbox:
         self._held: dict[str | None, int] = {}
         self._coalesced = 0
         self._dropped = 0
-        self._arrived = threading.Event()
+        self._arrived = arrived if arrived is not None else threading.Event()
+        """Set when an event is pushed (shared with the bus's command queryable, so that one
+        wait serves both)."""
 
     def push(self, event: ThreatEvent) -> None:
         """Keep ``event`` as its key's newest; drop it if the key is new and its sender full."""
@@ -358,6 +365,42 @@ def to_json_bytes(value: Mapping[str, Any]) -> bytes:
     return json.dumps(_jsonable(value), allow_nan=False, separators=(",", ":")).encode()
 
 
+MAX_PENDING_COMMANDS = 16
+"""Commands queued and not yet answered; more are refused at once (reason ``busy``)."""
+
+
+def _answer(query: Any, vehicle_key: str, doc: Mapping[str, Any]) -> None:
+    """Reply once to a query and finalise it (zenoh-python sends the final response on drop)."""
+    try:
+        query.reply(f"{vehicle_key}/command", to_json_bytes(doc), encoding=_JSON)
+    except Exception:  # the querier went away: nothing to do
+        log.debug("command reply failed", exc_info=True)
+    finally:
+        with contextlib.suppress(Exception):
+            query.drop()
+
+
+@dataclass(eq=False)
+class CommandRequest:
+    """One command query: its body (signature fields removed, authenticated when a command key
+    is configured) and the query to :meth:`answer` once."""
+
+    body: dict[str, Any]
+    received_s: float
+    _query: Any
+    _vehicle_key: str
+    _bus: ZenohBus
+    answered: bool = False
+
+    def answer(self, doc: Mapping[str, Any]) -> None:
+        """Reply ``doc`` (``accepted``, ``mission_id``, ``reason``); later calls do nothing."""
+        if self.answered:
+            return
+        self.answered = True
+        _answer(self._query, self._vehicle_key, doc)
+        self._bus._command_answered()
+
+
 class ZenohBus:
     """The service's Zenoh session (a context manager: ``with ZenohBus(...) as bus``).
 
@@ -392,10 +435,18 @@ class ZenohBus:
         self._threats_root = f"{cfg.prefix}/threats/"
         self.clock = clock
         self._unix_clock = unix_clock
-        self._inbox = ThreatInbox(max_keys)
+        self._wake = threading.Event()
+        self._inbox = ThreatInbox(max_keys, self._wake)
         self.rejections = RejectionLog(log, "threat message", clock=clock)
         """Threat PUTs and DELETEs refused before the inbox, counted and logged at a bounded
         rate."""
+        command_key = load_command_hmac_key(cfg, os.environ if environ is None else environ)
+        self._command_auth = None if command_key is None else Authenticator(command_key)
+        self._commands: queue.SimpleQueue[CommandRequest] = queue.SimpleQueue()
+        self._commands_pending = 0
+        self._commands_lock = threading.Lock()
+        self.command_rejections = RejectionLog(log, "command", clock=clock)
+        """Commands refused before the service saw them (unauthenticated, replayed, busy)."""
         self._status_provider = status_provider
         self._status_lock = threading.Lock()
         self._status_snapshot: tuple[bytes, float] | None = None
@@ -441,6 +492,7 @@ class ZenohBus:
             self._entities = [
                 session.declare_subscriber(f"{self._threats_root}**", self._on_threat),
                 session.declare_queryable(f"{self.vehicle_key}/status", self._on_status),
+                session.declare_queryable(f"{self.vehicle_key}/command", self._on_command),
                 session.liveliness().declare_token(f"{self.vehicle_key}/alive"),
             ]
             self._publishers = {
@@ -540,15 +592,74 @@ class ZenohBus:
             return
         query.reply(f"{self.vehicle_key}/status", snapshot[0], encoding=_JSON)
 
+    def _on_command(self, query: zenoh.Query) -> None:
+        """Zenoh's thread: authenticate (with a command key) and queue the command with its
+        query; the service answers it (:meth:`CommandRequest.answer`) within a second."""
+        try:
+            payload = b"" if query.payload is None else query.payload.to_bytes()
+            received_s, received_unix_s = self.clock(), self._unix_clock()
+            key_expr = str(query.key_expr)
+        except Exception:  # never raise on Zenoh's thread: refuse
+            _answer(
+                query,
+                self.vehicle_key,
+                {"accepted": False, "mission_id": None, "reason": "malformed query"},
+            )
+            return
+        refusal: Rejection | None = None
+        body: dict[str, Any] = {}
+        if self._command_auth is not None:
+            verdict = self._command_auth.check("get", key_expr, payload, received_unix_s)
+            if isinstance(verdict, Rejection):
+                refusal = verdict
+            else:
+                body = verdict.body
+        else:
+            decoded = decode_object(payload, MAX_PAYLOAD_BYTES)
+            if isinstance(decoded, Rejection):
+                refusal = decoded
+            else:
+                body = {k: v for k, v in decoded.items() if k not in SIGNATURE_FIELDS}
+        with self._commands_lock:
+            busy = self._commands_pending >= MAX_PENDING_COMMANDS
+            if refusal is None and not busy:
+                self._commands_pending += 1
+        if refusal is None and busy:
+            refusal = Rejection("busy", "too many commands pending")
+        if refusal is not None:
+            self.command_rejections.note(refusal, key_expr)
+            doc = {
+                "accepted": False,
+                "mission_id": None,
+                "reason": f"{refusal.reason}: {refusal.detail}",
+            }
+            _answer(query, self.vehicle_key, doc)
+            return
+        self._commands.put(CommandRequest(body, received_s, query, self.vehicle_key, self))
+        self._wake.set()
+
+    def _command_answered(self) -> None:
+        with self._commands_lock:
+            self._commands_pending -= 1
+
+    def drain_commands(self) -> list[CommandRequest]:
+        """Every command received since the last drain (each to be answered)."""
+        out: list[CommandRequest] = []
+        while True:
+            try:
+                out.append(self._commands.get_nowait())
+            except queue.Empty:
+                return out
+
     def status_stats(self) -> StatusStats:
         """Status queries answered and refused so far."""
         with self._status_lock:
             return StatusStats(self._status_answered, self._status_refused)
 
-    def wait_for_threats(self, timeout_s: float) -> bool:
-        """Sleep until a threat event arrives (True) or ``timeout_s`` passes (False): a caller
-        that polls with this reacts to a report at once instead of at its next tick."""
-        return self._inbox.wait(timeout_s)
+    def wait_for_input(self, timeout_s: float) -> bool:
+        """Sleep until a threat event or a command arrives (True) or ``timeout_s`` passes (False):
+        a caller that polls with this reacts at once instead of at its next tick."""
+        return self._wake.wait(timeout_s)
 
     def drain_threat_events(self) -> list[ThreatEvent]:
         """Every threat event received (and authenticated) since the last drain, newest per
@@ -717,3 +828,62 @@ def remove_threat(
         sign = signer(cfg, key, env, seq_source, unix_clock)
         attachment = to_json_bytes(sign({}, "delete", threat_key(cfg, threat_id)))
     return _send_threat(cfg, threat_id, None, match_timeout_s, attachment)
+
+
+def vehicle_key(cfg: ZenohConfig, vehicle_id: str) -> str:
+    """``{prefix}/vehicles/{vehicle_id}``."""
+    return f"{cfg.prefix}/vehicles/{vehicle_id}"
+
+
+def _query_vehicle(
+    cfg: ZenohConfig, vehicle_id: str, what: str, payload: bytes | None, timeout_s: float
+) -> dict[str, Any]:
+    """GET ``{vehicle}/{what}`` once the vehicle's liveliness token is seen; its JSON reply.
+
+    InputError when the vehicle cannot be reached or does not answer within ``timeout_s``.
+    """
+    root = vehicle_key(cfg, vehicle_id)
+    try:
+        session = zenoh.open(_publisher_config(cfg))
+    except zenoh.ZError as err:
+        raise InputError(f"zenoh: cannot open session: {err}") from None
+    with session:
+        deadline = time.monotonic() + timeout_s
+        while not list(session.liveliness().get(f"{root}/alive", timeout=0.2)):
+            if time.monotonic() > deadline:
+                raise InputError(f"vehicle {vehicle_id!r}: not reachable on the bus ({root})")
+        left = max(deadline - time.monotonic(), 1.0)
+        replies = list(session.get(f"{root}/{what}", payload=payload, timeout=left))
+    for reply in replies:
+        if reply.ok is not None:
+            doc = json.loads(reply.ok.payload.to_bytes())
+            if isinstance(doc, dict):
+                return doc
+        elif reply.err is not None:
+            raise InputError(f"{what}: {reply.err.payload.to_bytes().decode(errors='replace')}")
+    raise InputError(f"vehicle {vehicle_id!r}: no answer to {what} within {timeout_s:g} s")
+
+
+def send_command(
+    cfg: ZenohConfig,
+    vehicle_id: str,
+    command: Mapping[str, Any],
+    *,
+    timeout_s: float = 5.0,
+    environ: Mapping[str, str] | None = None,
+    seq_source: Callable[[], int] | None = None,
+) -> dict[str, Any]:
+    """Send one operator command (signed when ``[zenoh] command_hmac_key_*`` is set) and return
+    the service's reply ``{"accepted", "mission_id", "reason"}``."""
+    env = os.environ if environ is None else environ
+    key_expr = f"{vehicle_key(cfg, vehicle_id)}/command"
+    key = load_command_hmac_key(cfg, env)
+    body: Mapping[str, Any] = command
+    if key is not None:
+        body = signer(cfg, key, env, seq_source)(command, "get", key_expr)
+    return _query_vehicle(cfg, vehicle_id, "command", to_json_bytes(body), timeout_s)
+
+
+def query_status(cfg: ZenohConfig, vehicle_id: str, *, timeout_s: float = 5.0) -> dict[str, Any]:
+    """The vehicle's ``status`` document."""
+    return _query_vehicle(cfg, vehicle_id, "status", None, timeout_s)

@@ -203,6 +203,8 @@ class MissionStatus:
     link_ok: bool
     position_m: tuple[float, float, float] | None
     velocity_m_s: tuple[float, float, float]
+    airborne: bool = False
+    """The autopilot says armed and the vehicle is not on the ground (the airborne rule)."""
 
 
 @dataclass(frozen=True)

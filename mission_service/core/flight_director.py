@@ -308,6 +308,7 @@ class FlightDirector:
         self._reboots_seen = 0
         self._tel_armed = False
         self._landed_state = LandedState.UNDEFINED
+        self._quality: StateQuality | None = None
         # vehicle requests
         self._request_id = 0
         self._asked: VehicleRequest | None = None
@@ -423,6 +424,7 @@ class FlightDirector:
         if s is not None and s.attitude_q is not None and self._stage is Stage.FLYING:
             age = max(age, s.attitude_age_s)
         quality = classify_age(age, self.params.thresholds)
+        self._quality = quality
         p, v = self._good
         if quality is not StateQuality.FRESH:
             p, v = predict(p, v, self._controller.last_acceleration_m_s2, t - self._good_rx_s)
@@ -576,8 +578,11 @@ class FlightDirector:
         if refusal is None and self._stage is Stage.FLYING and self._phase.phase is Phase.LAND:
             refusal = "landing: wait until landed"
         if refusal is None and self._stage is Stage.IDLE:
-            if self._good is None:
-                refusal = "no telemetry from the autopilot"
+            if self._good is None or self._quality not in (
+                StateQuality.FRESH,
+                StateQuality.BRIDGED,
+            ):
+                refusal = "no fresh telemetry from the autopilot"
             elif self._tel_armed and not self._on_ground():
                 refusal = "the vehicle is armed and in the air"
         if refusal is not None:
@@ -1570,6 +1575,7 @@ class FlightDirector:
             link_ok=self._stage is not Stage.LINK_DOWN,
             position_m=None if p is None else (float(p[0]), float(p[1]), float(p[2])),
             velocity_m_s=(0.0, 0.0, 0.0) if v is None else (float(v[0]), float(v[1]), float(v[2])),
+            airborne=self._tel_armed and not self._on_ground(),
         )
 
 
