@@ -1,82 +1,144 @@
 """The reference trajectory: a planned path made dynamically feasible and time-parameterised.
 
 The MPC (thesis eq. 3.1-3.7) tracks ``p_path(t)`` with the terrain floor (3.7) as a hard bound on
-z; this module builds that ``p_path(t)`` from a :class:`PlannedPath` (thesis ch. 6) in four steps.
+z; this module builds that ``p_path(t)`` from a :class:`PlannedPath` (thesis ch. 6) in four steps,
+each vectorised along the path and each chosen for the cruise speed ``v``.
 
-1. Horizontal geometry. The polyline is resampled every ``DS_M`` and smoothed by projected
-   iterative averaging: a moving average of half-width ``SMOOTH_HALF_M``, then every point is
-   clipped to a disk of radius ``corridor_m - CORRIDOR_MARGIN_M`` around its own polyline point
-   ``q_i`` (so its distance to the polyline is at most that, whatever the corner) and pushed out
-   of every no-fly disk and building footprint (grown by ``KEEP_OUT_MARGIN_M``). The fixed point is
-   a gentle curve wherever the corridor allows; two short final averages make it C2.
-2. Vertical profile. The floor is ``f(s) = max_{|xy - c(s)|_inf <= r} H(xy) + clearance`` with H
-   the bilinear terrain and ``r = tracking_bound_m + DS_M / 2`` (exact:
-   :meth:`Terrain.max_height_within`).
-   ``z(s) = B_w^3 M_{3w} f``: a moving max of half-width ``3w`` followed by three moving averages
-   of half-width ``w``. Since ``B_w M_{(k+1)w} f >= M_{kw} f`` pointwise, ``z >= f`` (a piecewise
-   cubic, C2 profile; no optimisation needed).
+1. Horizontal geometry: the smoothest curve in the corridor. The polyline is resampled every
+   ``DS_XY_M`` into ``q_i`` and the curve ``p_i`` solves
+
+       min  sum_i |p_i - q_i|^2 + (L / ds)^6 sum_i |Delta^3 p_i|^2
+       s.t. |p_i - q_i| <= corridor_m - CORRIDOR_MARGIN_M,  p_0 = q_0,  p_n = q_n,
+            p_i outside every no-fly disk and footprint (grown by ``KEEP_OUT_MARGIN_M``),
+
+   a third-difference smoothing spline of length scale ``L = SMOOTH_LENGTH_M`` held in the
+   corridor, solved by over-relaxed ADMM: one banded Cholesky factorisation, then per iteration
+   one banded solve and a projection onto the disks (and out of the keep-outs). The staircases
+   of an 8-neighbour path become straight lines wherever the corridor holds one; its real
+   corners become curves of bounded curvature and curvature rate, whose lateral acceleration
+   ``kappa v^2`` and jerk ``kappa' v^3`` are what cap the speed there. The curve is resampled
+   every ``DS_M`` of arc (a cubic spline in chord length).
+2. Vertical profile: a speed-dependent upper envelope of the floor
+   ``f(s) = max_{|xy - c(s)|_inf <= r} H(xy) + clearance`` (H the bilinear terrain, exact:
+   :meth:`Terrain.max_height_within`; ``r = tracking_bound_m + ds + 1 mm``, so that ``f``
+   interpolated linearly between two samples bounds every point of the curve between them).
+   With ``k_c`` (crests) and ``k_v`` (valleys) the curvatures that ``Z_CURVE_SHARE`` of the
+   vertical acceleration bounds allows at cruise, ``k = share * a_z / v^2``, the Lasry-Lions
+   double envelope
+
+       g = ((M_h f)^lambda)_mu,   f^lambda(s) = max_x f(x) - (s - x)^2 / (2 lambda),
+                                  g_mu(s)     = min_y g(y) + (s - y)^2 / (2 mu),
+
+   with ``mu = 1 / k_v`` and ``lambda = mu + 1 / k_c`` satisfies ``g >= M_h f`` and
+   ``-k_c <= g'' <= k_v``; the moving average ``z = B_h g`` of half-width
+   ``h = (k_c + k_v) v^3 / (2 j_z)`` then bounds ``|z'''|`` by ``j_z / v^3`` and keeps
+   ``z >= f`` (``M_h`` is the moving max of the same half-width). The profile is as low as those
+   curvatures allow: a slow mission hugs the terrain, a fast one flies a smoother line, and
+   neither has to slow down for its profile.
 3. Timing law ``s(t)``. A speed limit ``v_lim(s)`` is the minimum of the cruise speed (3-D:
-   ``v_cruise / |p'(s)|``), ``sqrt(a_lat / kappa)``, ``(j / |kappa'|)^(1/3)``,
-   ``sqrt(a_z / |z''|)`` and ``(j / |z'''|)^(1/3)``; its moving minimum over the distance the
-   smoothing below can shift it, a forward-backward pass with tangential acceleration ``a_t``
-   (``v_{i+1}^2 <= v_i^2 + 2 a_t ds``, starting and ending at rest) and the exact segment times
-   ``dt_i = 2 ds / (v_i + v_{i+1})`` give an acceleration-limited ``s(t)``; convolving it with
-   boxes of widths ``T1 = 2 a_t / j_t`` and ``T1 / 2`` (the S-curve construction) bounds the
-   tangential jerk by ``2 a_t / T1 = j_t`` and keeps the rest at both ends.
-4. ``p(t) = c(s(t))`` sampled every ``DT_TABLE_S`` and interpolated by a quintic spline in t
-   (rest at both ends), so that v, a, j are its exact derivatives. The spline's per-axis
-   acceleration and jerk are then measured; if any exceeds the reference's share
-   (``authority`` x the vehicle's bounds), time is stretched uniformly by
-   ``c = max(1, sqrt(a/a_lim), (j/j_lim)^(1/3))`` (v / c, a / c^2, j / c^3).
+   ``v / |c'(s)|``), ``sqrt(a_lat / |kappa|)``, ``(j_lat / |kappa'|)^(1/3)``,
+   ``sqrt(a_z / |z''|)`` and ``(j_z / |z'''|)^(1/3)`` (``a_lat``, ``j_lat`` per axis, so larger
+   on a diagonal heading). The tangential acceleration ``a_t(s)`` is what each axis's bound
+   leaves beside those curvature terms at ``v_lim``. A forward-backward pass
+   ``v_i^2 = min_k (v_lim_k^2 + |A_i - A_k|)``, ``A = int 2 a_t ds``, from the start speed
+   (rest, or the speed of a replan's initial state along the new path) to rest at the goal, and
+   the exact segment times ``dt_i = 2 ds / (v_i + v_{i+1})`` give an acceleration-limited
+   ``s(t)``; convolving it with boxes of widths ``T1 = 2 max(a_t) / j_t`` and ``T1 / 2`` (the
+   S-curve construction) bounds the tangential jerk by ``j_t``. The start is padded with the
+   start speed, so a replan at cruise stays at cruise.
+4. ``p(t) = c(s(t))`` sampled every ``DT_TABLE_S`` is checked with finite differences against
+   the cruise speed and the reference's share (``authority`` x the vehicle's bounds of eq. 3.4,
+   3.6) of acceleration and jerk per axis; where it exceeds them, ``v_lim`` and ``a_t`` come down
+   locally by the excess and step 3 runs again (two rounds on the bundled mission). The table
+   is then interpolated by a quintic spline in t and stored as power-series pieces, one per
+   knot interval, so that a sample is one gather and one small product and the largest
+   acceleration and jerk of every piece are found exactly (at the ends and the roots of the
+   next derivative); a residual excess stretches time uniformly by
+   ``c = max(1, sqrt(a / a_lim), (j / j_lim)^(1/3))``.
 
-Replanning: with ``initial = (p0, v0, a0)`` the reference is ``p(t) + e(t)`` where ``e`` is the
-quintic ``e(0) = p0 - p(0)``, ``e'(0) = v0 - p'(0)``, ``e''(0) = a0 - p''(0)``, ``e = e' = e'' = 0``
-at ``t = T_b``, with the shortest ``T_b`` (geometric search) that keeps the sum within the limits.
-So p, v, a are continuous at the switch and the reference lies on the new path after ``T_b``.
+Replanning: with ``initial = (p0, v0, a0)`` the timing law starts at the point of the new curve
+nearest ``p0`` (the path is extended backwards along its first segment when ``p0`` lies behind
+its start) at the speed of ``v0`` along it, and the reference is ``p(t) + e(t)`` where ``e`` is
+the quintic ``e(0) = p0 - p(0)``, ``e'(0) = v0 - p'(0)``, ``e''(0) = a0 - p''(0)``,
+``e = e' = e'' = 0`` at ``t = T_b``, with the shortest ``T_b`` on the knot grid that keeps the
+sum within the limits. So p, v, a are continuous at the switch and the reference lies on the new
+path after ``T_b``.
 
-Pure: no clock, no I/O. Sampling is a spline evaluation (vectorised, no loop over the path).
+Pure: no clock, no I/O.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from math import comb, factorial
 
 import numpy as np
 from numpy.typing import ArrayLike
 from scipy.interpolate import BSpline, CubicSpline, make_interp_spline
-from scipy.ndimage import maximum_filter1d, minimum_filter1d, uniform_filter1d
+from scipy.linalg import cholesky_banded, lapack
+from scipy.ndimage import grey_dilation, grey_erosion, maximum_filter1d, uniform_filter1d
 from scipy.spatial import cKDTree
 
 from mission_service.core.terrain import Terrain
 from mission_service.errors import InputError
 from mission_service.types import Block, FloatArray, NoFlyZone, PlannedPath, ReferenceWindow
 
-DS_M = 0.05
-"""Spacing of the dense geometry table along the horizontal arc."""
-DT_TABLE_S = 0.02
-"""Spacing of the time table the quintic spline interpolates."""
-SMOOTH_HALF_M = 1.0
-"""Half-width of the moving average of the projected smoothing (step 1)."""
-SMOOTH_ITERATIONS = 60
-FINAL_SMOOTH_HALF_M = 0.15
-"""Half-width of the two unprojected averages that end step 1."""
-CORRIDOR_MARGIN_M = 0.06
-"""Part of the corridor kept free for the final averages and the spline."""
+DS_M = 0.1
+"""Spacing of the geometry table (floor, vertical profile, speed limits) along the arc."""
+DS_XY_M = 0.25
+"""Spacing of the points the horizontal smoothing solves for."""
+DS_ENVELOPE_M = 0.2
+"""Node spacing of the parabolic envelopes of step 2."""
+DT_TABLE_S = 0.08
+"""Knot spacing of the quintic time table."""
+SMOOTH_LENGTH_M = 3.0
+"""Length scale ``L`` of the horizontal smoothing (step 1)."""
+ADMM_RHO = 1.0e4
+ADMM_RELAX = 1.6
+ADMM_MAX_ITERATIONS = 300
+ADMM_CHECK_EVERY = 5
+ADMM_TOLERANCE_M = 0.005
+"""The ADMM projects onto the corridor shrunk by this and stops once its smooth iterate is
+inside the corridor itself (and outside every keep-out)."""
+CORRIDOR_MARGIN_M = 0.02
+"""Part of the corridor kept free for the interpolating splines."""
 KEEP_OUT_MARGIN_M = 0.1
 """No-fly disks and footprints are grown by this much while smoothing."""
 FINAL_KEEP_OUT_M = 0.02
-"""... and by this much in the last push, which the resampled chords and the spline keep."""
-Z_SMOOTH_MIN_HALF_M = 0.5
-Z_SMOOTH_HALF_S = 0.3
-"""Vertical smoothing half-width ``w = max(0.5 m, 0.3 s * cruise)``."""
+"""... and by this much in the last push, which the resampled curve and the splines keep."""
+FLOOR_EPS_M = 1.0e-3
+"""Added to the floor's search radius for the interpolation error of the splines."""
 Z_MARGIN_M = 0.005
-"""Added to the smoothed profile so that rounding never puts it below the floor."""
+"""Added to the vertical profile so that its spline never dips below the floor."""
+A_LATERAL_SHARE = 0.85
+"""Share of the horizontal acceleration bound for turning; speed changes get what is left."""
+Z_CURVE_SHARE = 0.6
+"""Share of the vertical acceleration bounds for the profile's curvature at cruise; the rest is
+for speed changes on slopes (``|z'| a_t``)."""
+J_TANGENT_SHARE = 0.5
+J_LATERAL_SHARE = 0.5
+J_VERTICAL_SHARE = 0.3
+"""Shares of the jerk bound for the S-curve, ``kappa' v^3`` and ``z''' v^3``."""
+A_TANGENT_MIN_M_S2 = 0.3
+"""The tangential acceleration is never planned below this (step 4 checks what it gives)."""
+CHECK_SAFETY = 0.97
+"""Step 4's finite-difference check aims this far inside the acceleration and jerk bounds."""
+SPEED_TOLERANCE = 1e-3
+"""The 3-D speed may exceed the cruise speed by this share before step 4 lowers it."""
+CORRECTION_MARGIN = 0.01
+"""Where step 4 finds an excess, the speed comes down by that factor and this much more."""
+CHECK_ROUNDS = 8
+SEARCH_START_M = 2.0
+"""A replan's start is looked for this far along the new curve (beyond any backward extension)."""
 NEAR_SEGMENTS = 16
 """Segments measured exactly per point before the k-d tree bound settles the rest."""
 BLEND_MIN_S = 0.2
 BLEND_GROWTH = 1.15
 BLEND_TRIES = 40
+BLEND_SAMPLES = 64
+TINY = 1e-12
+_POWERS = np.arange(6.0)
 
 
 @dataclass(frozen=True)
@@ -85,7 +147,8 @@ class ReferenceLimits:
 
     Defaults: Table 3.1 (jerk 70 m/s^3, |a_xy| <= 20 m/s^2) and ``f_min - g <= a_z <= f_max - g``
     with f_min = 5 m/s^2 and f_max = 2 g (hover thrust 0.5). The reference uses ``authority`` of
-    every acceleration and jerk bound, leaving the rest to the MPC.
+    every acceleration and jerk bound, leaving the rest to the MPC. ``corridor_m`` is how far the
+    reference may stray horizontally from the planned polyline.
     """
 
     speed_m_s: float = 2.0
@@ -116,8 +179,9 @@ class ReferenceLimits:
             raise InputError("reference limits: tracking_bound_m must be >= 0")
         if not 0 < self.authority <= 1:
             raise InputError(f"reference limits: authority must be in (0, 1], got {self.authority}")
-        if self.corridor_m <= CORRIDOR_MARGIN_M:
-            raise InputError(f"reference limits: corridor_m must exceed {CORRIDOR_MARGIN_M} m")
+        least = CORRIDOR_MARGIN_M + ADMM_TOLERANCE_M
+        if self.corridor_m <= least:
+            raise InputError(f"reference limits: corridor_m must exceed {least} m")
 
     @property
     def ref_acc_xy_m_s2(self) -> float:
@@ -135,10 +199,7 @@ class ReferenceLimits:
         return self.authority * self.jerk_max_m_s3
 
 
-def _box(values: FloatArray, half: int) -> FloatArray:
-    """Moving average of half-width ``half`` samples along axis 0, edges extended."""
-    out: FloatArray = uniform_filter1d(values, size=2 * half + 1, axis=0, mode="nearest")
-    return out
+# ----------------------------------------------------------------------------- step 1
 
 
 def _keep_out(
@@ -170,14 +231,77 @@ def _keep_out(
     return p
 
 
-def _resample(points: FloatArray, ds: float) -> tuple[FloatArray, FloatArray]:
-    """Points at uniform chord-length spacing (close to ``ds``) along a polyline, and their s."""
+def _near_path(
+    polyline: FloatArray,
+    reach_m: float,
+    no_fly: Sequence[NoFlyZone],
+    blocks: Sequence[Block],
+) -> tuple[list[NoFlyZone], list[Block]]:
+    """The keep-outs that come within ``reach_m`` of the polyline (no other can matter)."""
+    lo = polyline.min(axis=0) - reach_m
+    hi = polyline.max(axis=0) + reach_m
+    zones = [
+        z
+        for z in no_fly
+        if lo[0] - z.radius_m <= z.x_m <= hi[0] + z.radius_m
+        and lo[1] - z.radius_m <= z.y_m <= hi[1] + z.radius_m
+        and float(polyline_distance_m(polyline, np.array([z.x_m, z.y_m]))) < z.radius_m + reach_m
+    ]
+    near_blocks = [
+        b
+        for b in blocks
+        if b.xmax_m >= lo[0] and b.xmin_m <= hi[0] and b.ymax_m >= lo[1] and b.ymin_m <= hi[1]
+    ]
+    return zones, near_blocks
+
+
+def _resample(points: FloatArray, ds: float) -> FloatArray:
+    """Points at uniform chord-length spacing (close to ``ds``) along a polyline."""
     seg = np.hypot(*np.diff(points, axis=0).T)
     s = np.concatenate([[0.0], np.cumsum(seg)])
     n = max(int(np.ceil(s[-1] / ds)), 1)
     s_new = np.linspace(0.0, s[-1], n + 1)
-    out = np.stack([np.interp(s_new, s, points[:, k]) for k in range(points.shape[1])], axis=1)
-    return out, s_new
+    return np.stack([np.interp(s_new, s, points[:, k]) for k in range(points.shape[1])], axis=1)
+
+
+_D3 = np.array([-1.0, 3.0, -3.0, 1.0])
+
+
+def _third_difference_gram(n: int) -> FloatArray:
+    """``D^T D`` of the third-difference operator ``D`` ((n - 3) x n), upper banded form (4, n)."""
+    band = np.zeros((4, n))
+    rows = n - 3
+    for k in range(4):
+        for r in range(4 - k):
+            band[3 - k, k + r : k + r + rows] += _D3[r] * _D3[r + k]
+    return band
+
+
+def _band_product(band: FloatArray, x: FloatArray) -> FloatArray:
+    """``A x`` for the symmetric matrix ``A`` in upper banded form ``(4, n)``."""
+    out: FloatArray = band[3][:, None] * x
+    for k in range(1, 4):
+        row = band[3 - k, k:][:, None]
+        out[:-k] += row * x[k:]
+        out[k:] += row * x[:-k]
+    return out
+
+
+def _smoothing_system(q: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """The Cholesky factor of ``I + (L / ds)^6 D^T D + rho I`` with the two ends eliminated (their
+    rows and columns the identity), and the ends' contribution to the other rows."""
+    n = q.shape[0]
+    band = _third_difference_gram(n) * (SMOOTH_LENGTH_M / DS_XY_M) ** 6
+    band[3] += 1.0 + ADMM_RHO
+    ends = np.zeros_like(q)
+    ends[[0, -1]] = q[[0, -1]]
+    coupling = _band_product(band, ends)
+    for k in range(1, 4):
+        column = np.arange(k, n)
+        touches = (column - k == 0) | (column - k == n - 1) | (column == 0) | (column == n - 1)
+        band[3 - k, k:][touches] = 0.0
+    band[3, [0, -1]] = 1.0
+    return cholesky_banded(band), coupling
 
 
 def _smooth_xy(
@@ -186,94 +310,358 @@ def _smooth_xy(
     no_fly: Sequence[NoFlyZone],
     blocks: Sequence[Block],
 ) -> FloatArray:
-    """Step 1 of the module docstring: the rounded horizontal curve, densely sampled."""
-    q, _ = _resample(polyline, DS_M)
-    if q.shape[0] < 3:
-        return q
+    """Step 1: the smoothest curve in the corridor (ADMM), resampled every ``DS_M`` of arc."""
+    q = _resample(polyline, DS_XY_M)
     radius = limits.corridor_m - CORRIDOR_MARGIN_M
-    half = max(round(SMOOTH_HALF_M / DS_M), 1)
-    p = q.copy()
-    for _ in range(SMOOTH_ITERATIONS):
-        p = _box(p, half)
-        p[0], p[-1] = q[0], q[-1]
-        d = p - q
-        norm = np.hypot(d[:, 0], d[:, 1])
-        scale = np.minimum(1.0, radius / np.maximum(norm, 1e-12))
-        p = _keep_out(q + d * scale[:, None], no_fly, blocks, KEEP_OUT_MARGIN_M)
-    final_half = max(round(FINAL_SMOOTH_HALF_M / DS_M), 1)
-    for _ in range(2):
-        p = _box(p, final_half)
-        p[0], p[-1] = q[0], q[-1]
-    p = _keep_out(p, no_fly, blocks, FINAL_KEEP_OUT_M)
-    curve, _ = _resample(p, DS_M)
-    return curve
+    if q.shape[0] < 8:
+        return _resample(q, DS_M)
+    zones, near_blocks = _near_path(polyline, radius + KEEP_OUT_MARGIN_M, no_fly, blocks)
+    inner = radius - ADMM_TOLERANCE_M
+    factor, coupling = _smoothing_system(q)
+    fixed = q - coupling
+    z = q.copy()
+    u = np.zeros_like(q)
+    p = q
+    for it in range(ADMM_MAX_ITERATIONS):
+        rhs = fixed + ADMM_RHO * (z - u)
+        rhs[[0, -1]] = q[[0, -1]]
+        p, _ = lapack.dpbtrs(factor, rhs)
+        v = ADMM_RELAX * p + (1.0 - ADMM_RELAX) * z + u
+        d = v - q
+        scale = np.minimum(1.0, inner / np.maximum(np.hypot(d[:, 0], d[:, 1]), TINY))
+        z = _keep_out(q + d * scale[:, None], zones, near_blocks, KEEP_OUT_MARGIN_M)
+        u = v - z
+        if it % ADMM_CHECK_EVERY == ADMM_CHECK_EVERY - 1:
+            off = p - q
+            inside = float(np.hypot(off[:, 0], off[:, 1]).max()) <= radius
+            if inside and np.array_equal(_keep_out(p, zones, near_blocks, 0.0), p):
+                break
+    d = p - q
+    scale = np.minimum(1.0, radius / np.maximum(np.hypot(d[:, 0], d[:, 1]), TINY))
+    p = _keep_out(q + d * scale[:, None], zones, near_blocks, FINAL_KEEP_OUT_M)
+    chord = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(p, axis=0).T))])
+    keep = np.concatenate([[True], np.diff(chord) > 1e-9])
+    curve = CubicSpline(chord[keep], p[keep], axis=0)
+    count = max(int(np.ceil(chord[-1] / DS_M)), 1)
+    out: FloatArray = curve(np.linspace(0.0, chord[-1], count + 1))
+    return out
 
 
-def _lift_above(floor: FloatArray, half: int) -> FloatArray:
-    """``B_w^3 M_{3w} f >= f``: a smooth (piecewise cubic) profile above ``floor``."""
-    z: FloatArray = maximum_filter1d(floor, size=6 * half + 1, mode="nearest")
-    for _ in range(3):
-        z = _box(z, half)
-    return z
+# ----------------------------------------------------------------------------- step 2
 
 
-def _forward_backward(v_lim: FloatArray, ds: float, a_t: float) -> FloatArray:
-    """Largest ``v <= v_lim`` with ``|v_{i+1}^2 - v_i^2| <= 2 a_t ds``, at rest at both ends.
+def _box(values: FloatArray, half: int) -> FloatArray:
+    """Moving average of half-width ``half`` samples along axis 0, edges extended."""
+    out: FloatArray = uniform_filter1d(values, size=2 * half + 1, axis=0, mode="nearest")
+    return out
 
-    ``v_i^2 = min_k (v_lim_k^2 + 2 a_t ds |i - k|)`` is computed by two cumulative minima of
-    ``v_lim^2 -+ 2 a_t s``.
+
+def _parabola(ds: float, radius_m: float, rise_m: float) -> FloatArray:
+    """``-x^2 / (2 R)`` sampled every ``ds`` out to where it has fallen by ``rise_m``."""
+    half = max(int(np.ceil(np.sqrt(2.0 * radius_m * max(rise_m, ds)) / ds)), 1)
+    x: FloatArray = np.arange(-half, half + 1, dtype=np.float64) * ds
+    out: FloatArray = -(x**2) / (2.0 * radius_m)
+    return out
+
+
+def _hermite_upsample(coarse: FloatArray, nodes: FloatArray, count: int) -> FloatArray:
+    """Catmull-Rom (C1 cubic Hermite, slopes by central differences) from values at the
+    increasing sample indices ``nodes`` to every index ``0..count - 1``."""
+    slope = np.gradient(coarse, nodes)
+    i = np.arange(count, dtype=np.float64)
+    j = np.clip(np.searchsorted(nodes, i, side="right") - 1, 0, coarse.size - 2)
+    width = nodes[j + 1] - nodes[j]
+    u = (i - nodes[j]) / width
+    u2, u3 = u**2, u**3
+    out: FloatArray = (
+        (2 * u3 - 3 * u2 + 1) * coarse[j]
+        + (u3 - 2 * u2 + u) * width * slope[j]
+        + (3 * u2 - 2 * u3) * coarse[j + 1]
+        + (u3 - u2) * width * slope[j + 1]
+    )
+    return out
+
+
+def _vertical_envelope(floor: FloatArray, ds: float, limits: ReferenceLimits) -> FloatArray:
+    """Step 2: ``z = B_h ((M_h f)^lambda)_mu >= f`` with bounded ``z''`` and ``z'''``.
+
+    The two parabolic envelopes run on nodes every ``DS_ENVELOPE_M``, each node taking the max
+    of ``M_h f`` over both intervals next to it; a C1 cubic brings them back to every sample,
+    and whatever that interpolation loses below ``f`` (millimetres) is added back uniformly.
     """
-    v2 = np.minimum(v_lim, v_lim.max()) ** 2
-    v2[0] = 0.0
+    a_lo, a_hi = limits.ref_acc_z_m_s2
+    v = limits.speed_m_s
+    k_crest = Z_CURVE_SHARE * -a_lo / v**2
+    k_valley = Z_CURVE_SHARE * a_hi / v**2
+    j_z = J_VERTICAL_SHARE * limits.ref_jerk_m_s3
+    half = max(round((k_crest + k_valley) * v**3 / (2.0 * j_z) / ds), 1)
+    rise = float(floor.max() - floor.min())
+    mu = 1.0 / k_valley
+    lam = mu + 1.0 / k_crest
+    g = maximum_filter1d(floor, size=2 * half + 1, mode="nearest")
+    step = max(int(DS_ENVELOPE_M / ds), 1)
+    nodes = np.append(np.arange(0, g.size - 1, step), g.size - 1)
+    coarse = maximum_filter1d(g, size=2 * step + 1, mode="nearest")[nodes]
+    coarse = grey_dilation(coarse, structure=_parabola(ds * step, lam, rise), mode="nearest")
+    coarse = grey_erosion(coarse, structure=_parabola(ds * step, mu, rise), mode="nearest")
+    z = _box(_hermite_upsample(coarse, nodes.astype(np.float64), g.size), half)
+    out: FloatArray = z + max(float((floor - z).max()), 0.0)
+    return out
+
+
+# ----------------------------------------------------------------------------- step 3
+
+
+def _curvature(d1: FloatArray, d2: FloatArray, d3: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Signed horizontal curvature ``kappa`` and ``d kappa / ds`` from the derivatives in the
+    horizontal arc length."""
+    xy1, xy2, xy3 = d1[:, :2], d2[:, :2], d3[:, :2]
+    norm2 = np.maximum((xy1**2).sum(axis=1), TINY)
+    cross = xy1[:, 0] * xy2[:, 1] - xy1[:, 1] * xy2[:, 0]
+    kappa = cross / norm2**1.5
+    dkappa = (xy1[:, 0] * xy3[:, 1] - xy1[:, 1] * xy3[:, 0]) / norm2**1.5 - 3.0 * cross * (
+        xy1 * xy2
+    ).sum(axis=1) / norm2**2.5
+    return kappa, dkappa
+
+
+def _axis_share(d1: FloatArray) -> FloatArray:
+    """``max(|cos theta|, |sin theta|)`` of the heading: a per-axis bound A allows ``A / that``
+    along the tangent or the normal alone (A along an axis, sqrt(2) A on a diagonal)."""
+    out: FloatArray = np.maximum(np.abs(d1[:, 0]), np.abs(d1[:, 1])) / np.maximum(
+        np.hypot(d1[:, 0], d1[:, 1]), TINY
+    )
+    return out
+
+
+def _speed_limits(
+    d1: FloatArray, d2: FloatArray, d3: FloatArray, limits: ReferenceLimits
+) -> FloatArray:
+    """``v_lim(s)`` of step 3 from the geometry's derivatives in the horizontal arc length."""
+    kappa, dkappa = _curvature(d1, d2, d3)
+    share = _axis_share(d1)
+    a_lo, a_hi = limits.ref_acc_z_m_s2
+    z2 = d2[:, 2]
+    a_z = Z_CURVE_SHARE * np.where(z2 < 0.0, -a_lo, a_hi)
+    jerk = limits.ref_jerk_m_s3
+    a_lat = A_LATERAL_SHARE * limits.ref_acc_xy_m_s2 / share
+    out: FloatArray = np.minimum.reduce(
+        [
+            limits.speed_m_s / np.linalg.norm(d1, axis=1),
+            np.sqrt(a_lat / np.maximum(np.abs(kappa), TINY)),
+            np.cbrt(J_LATERAL_SHARE * jerk / share / np.maximum(np.abs(dkappa), TINY)),
+            np.sqrt(a_z / np.maximum(np.abs(z2), TINY)),
+            np.cbrt(J_VERTICAL_SHARE * jerk / np.maximum(np.abs(d3[:, 2]), TINY)),
+        ]
+    )
+    return out
+
+
+def _tangential_acceleration(
+    d1: FloatArray, d2: FloatArray, v_lim: FloatArray, limits: ReferenceLimits
+) -> FloatArray:
+    """``a_t(s)``: what each axis's bound leaves beside the curvature terms at ``v_lim``.
+
+    Per axis ``|c'_k a_t + c''_k v^2| <= A_k`` (derivatives in the horizontal arc length), so
+    ``a_t <= (A_k - |c''_k| v_lim^2) / |c'_k|``; vertically both signs of ``z'' v^2`` against
+    ``[a_lo, a_hi]``.
+    """
+    v2 = v_lim**2
+    a_xy = limits.ref_acc_xy_m_s2
+    a_lo, a_hi = limits.ref_acc_z_m_s2
+    room = [(a_xy - np.abs(d2[:, k]) * v2) / np.maximum(np.abs(d1[:, k]), TINY) for k in range(2)]
+    z_room = np.minimum(-a_lo + d2[:, 2] * v2, a_hi - d2[:, 2] * v2)
+    room.append(z_room / np.maximum(np.abs(d1[:, 2]), TINY))
+    out: FloatArray = np.maximum(np.minimum.reduce(room), A_TANGENT_MIN_M_S2)
+    return out
+
+
+def _forward_backward(v_lim: FloatArray, ds: float, a_t: FloatArray, v_start: float) -> FloatArray:
+    """Largest ``v <= v_lim`` with ``|v_{i+1}^2 - v_i^2| <= 2 a_t ds``, from ``v_start`` to rest.
+
+    ``v_i^2 = min_k (v_lim_k^2 + |A_i - A_k|)`` with ``A`` the running sum of ``2 a_t ds``: two
+    cumulative minima, of ``v_lim^2 - A`` forwards and of ``v_lim^2 + A`` backwards.
+    """
+    v2 = v_lim**2
+    v2[0] = min(float(v2[0]), v_start**2)
     v2[-1] = 0.0
-    s = np.arange(v2.size) * ds * 2.0 * a_t
-    fwd = np.minimum.accumulate(v2 - s) + s
-    bwd = (np.minimum.accumulate((v2 + s)[::-1]) - s[::-1])[::-1]
+    big_a = np.concatenate([[0.0], np.cumsum(2.0 * ds * np.minimum(a_t[1:], a_t[:-1]))])
+    fwd = np.minimum.accumulate(v2 - big_a) + big_a
+    bwd = np.minimum.accumulate((v2 + big_a)[::-1])[::-1] - big_a
     out: FloatArray = np.sqrt(np.maximum(np.minimum(fwd, bwd), 0.0))
     return out
 
 
+@dataclass(frozen=True)
+class _Timing:
+    """``s(t)`` on the grid ``k * DT_TABLE_S`` (arc length from the start sample) and its speed
+    and acceleration at ``t = 0``."""
+
+    s_m: FloatArray
+    speed0_m_s: float
+    accel0_m_s2: float
+
+
 def _timing_law(
-    s: FloatArray, v_lim: FloatArray, a_t: float, j_t: float, v_cap: float
-) -> tuple[FloatArray, float]:
-    """Step 3: ``s(t)`` on the uniform grid ``k * DT_TABLE_S`` (rest at both ends) and its T."""
-    ds = float(s[1] - s[0])
-    t1 = 2.0 * a_t / j_t
-    t2 = t1 / 2.0
-    n1 = max(round(t1 / DT_TABLE_S), 1)
-    n2 = max(round(t2 / DT_TABLE_S), 1)
-    shift_m = v_cap * (n1 + n2) * DT_TABLE_S
-    window = 2 * max(int(np.ceil(shift_m / ds)), 0) + 1
-    v = _forward_backward(minimum_filter1d(v_lim, size=window, mode="nearest"), ds, a_t)
+    ds: float, v_lim: FloatArray, a_t: FloatArray, j_t: float, v_start: float
+) -> _Timing:
+    """Step 3: the acceleration-limited pass sampled in time, then the S-curve boxes."""
+    n1 = max(int(np.ceil(2.0 * float(a_t.max()) / j_t / DT_TABLE_S - 1e-9)), 1)
+    n2 = max((n1 + 1) // 2, 1)
+    v = _forward_backward(v_lim, ds, a_t, v_start)
+    s = np.arange(v.size) * ds
     dt = 2.0 * ds / np.maximum(v[1:] + v[:-1], 1e-9)
     t = np.concatenate([[0.0], np.cumsum(dt)])
     grid = np.arange(0.0, t[-1] + DT_TABLE_S, DT_TABLE_S)
     i = np.clip(np.searchsorted(t, grid, side="right") - 1, 0, s.size - 2)
     tau = np.minimum(grid - t[i], dt[i])
     s_t = s[i] + v[i] * tau + 0.5 * ((v[i + 1] - v[i]) / dt[i]) * tau**2
-    s_t = np.concatenate([np.zeros(n1 + n2), s_t, np.full(n1 + n2, s[-1])])
+    pad = n1 + n2 + 2
+    front = float(v[0]) * DT_TABLE_S * np.arange(-pad, 0)
+    s_t = np.concatenate([front, s_t, np.full(pad, s[-1])])
     for n in (n1, n2):
-        kernel = np.full(n, 1.0 / n)
-        s_t = np.convolve(s_t, kernel, mode="valid")
-    first = int(np.flatnonzero(s_t > 0.0)[0]) - 1 if (s_t > 0).any() else 0
+        s_t = np.convolve(s_t, np.full(n, 1.0 / n), mode="valid")
+    k = int(np.argmax(s_t > 0.0))
+    if v[0] > 0.0:
+        # the zero crossing lies between samples k - 1 and k: shift the grid onto it
+        frac = -s_t[k - 1] / (s_t[k] - s_t[k - 1])
+        s_t = (1.0 - frac) * s_t[k - 2 : -1] + frac * s_t[k - 1 :]
+        speed0 = (s_t[2] - s_t[0]) / (2.0 * DT_TABLE_S)
+        accel0 = (s_t[2] - 2.0 * s_t[1] + s_t[0]) / DT_TABLE_S**2
+        s_t = s_t[1:]
+        s_t[0] = 0.0
+    else:
+        s_t = s_t[k - 1 :]
+        speed0 = accel0 = 0.0
     moving = s_t < s[-1] - 1e-9
-    last = int(np.flatnonzero(moving)[-1]) + 1 if moving.any() else s_t.size - 1
-    s_t = np.clip(s_t[max(first, 0) : last + 1], 0.0, s[-1])
+    last = int(np.flatnonzero(moving)[-1]) + 1 if moving.any() else 0
+    s_t = np.clip(s_t[: last + 1], 0.0, s[-1])
     s_t[-1] = s[-1]
-    return s_t, (s_t.size - 1) * DT_TABLE_S
+    return _Timing(s_t, float(speed0), float(accel0))
 
 
-def _spline_eval(spline: BSpline, t: FloatArray) -> tuple[FloatArray, ...]:
-    return tuple(np.asarray(spline(t, nu), dtype=np.float64) for nu in range(4))
+# ----------------------------------------------------------------------------- step 4
 
 
-def _axis_excess(acc: FloatArray, jerk: FloatArray, limits: ReferenceLimits) -> float:
-    """The time-stretch factor ``c >= 1`` that brings a and j within the reference's bounds."""
+def _axis_ratio(acc: FloatArray, jerk: FloatArray, limits: ReferenceLimits) -> FloatArray:
+    """Per row, ``max(sqrt(a / a_lim), (j / j_lim)^(1/3))`` over the axes (> 1: too much)."""
     a_lo, a_hi = limits.ref_acc_z_m_s2
-    a_xy = float(np.abs(acc[:, :2]).max(initial=0.0)) / limits.ref_acc_xy_m_s2
-    a_z = max(float(acc[:, 2].max(initial=0.0)) / a_hi, float(acc[:, 2].min(initial=0.0)) / a_lo)
-    j = float(np.abs(jerk).max(initial=0.0)) / limits.ref_jerk_m_s3
-    return float(max(1.0, np.sqrt(max(a_xy, a_z)), np.cbrt(j)))
+    a_ratio = np.maximum.reduce(
+        [
+            np.abs(acc[:, 0]) / limits.ref_acc_xy_m_s2,
+            np.abs(acc[:, 1]) / limits.ref_acc_xy_m_s2,
+            acc[:, 2] / a_hi,
+            acc[:, 2] / a_lo,
+        ]
+    )
+    j_ratio = np.abs(jerk).max(axis=1) / limits.ref_jerk_m_s3
+    out: FloatArray = np.maximum(np.sqrt(np.maximum(a_ratio, 0.0)), np.cbrt(j_ratio))
+    return out
+
+
+def _table_excess(
+    table: FloatArray, s_t: FloatArray, s_count: int, ds: float, limits: ReferenceLimits
+) -> FloatArray:
+    """Per geometry sample, the factor the speed there must come down by: the time table's
+    finite-difference 3-D speed over the cruise speed, and ``sqrt`` / cube root of its
+    acceleration and jerk over their bounds, each row spread over the arc its stencil covers."""
+    if table.shape[0] < 4:
+        return np.ones(s_count)
+    speed = np.linalg.norm(table[2:-1] - table[:-3], axis=1) / (2.0 * DT_TABLE_S)
+    acc = (table[2:-1] - 2.0 * table[1:-2] + table[:-3]) / DT_TABLE_S**2
+    jerk = (table[3:] - 3.0 * table[2:-1] + 3.0 * table[1:-2] - table[:-3]) / DT_TABLE_S**3
+    ratio = np.maximum(
+        _axis_ratio(acc, jerk, limits) / CHECK_SAFETY,
+        speed / (limits.speed_m_s * (1.0 + SPEED_TOLERANCE)),
+    )
+    marks = np.ones(s_count)
+    where = np.clip(np.rint(s_t[1:-2] / ds).astype(np.int64), 0, s_count - 1)
+    np.maximum.at(marks, where, ratio)
+    half = int(np.ceil(2.0 * float(np.diff(s_t).max(initial=0.0)) / ds)) + 1
+    out: FloatArray = maximum_filter1d(marks, size=2 * half + 1, mode="nearest")
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class _Pieces:
+    """A piecewise quintic on the uniform knots ``k * h``: ``coeffs[k, m, c]`` multiplies
+    ``x^m`` (``x = tau - k h``) in column ``c`` of ``(p, v, a, j)`` (12 columns)."""
+
+    h: float
+    coeffs: FloatArray
+
+    @classmethod
+    def from_power(cls, h: float, power: FloatArray) -> _Pieces:
+        """From ``power[k, m, axis]``, the position's coefficients of ``x^m`` on piece k."""
+        coeffs = np.zeros((power.shape[0], 6, 12))
+        coeffs[:, :, 0:3] = power
+        for order in range(1, 4):
+            m = np.arange(6 - order)
+            factor = np.prod([m + o for o in range(1, order + 1)], axis=0)
+            coeffs[:, : 6 - order, 3 * order : 3 * order + 3] = (
+                power[:, order:, :] * factor[None, :, None]
+            )
+        return cls(h, coeffs)
+
+    @classmethod
+    def from_spline(cls, knots: FloatArray, spline: BSpline) -> _Pieces:
+        """The pieces of a quintic spline on the uniform ``knots`` (Taylor at each left knot)."""
+        left = knots[:-1]
+        power = np.stack([np.asarray(spline(left, m)) / factorial(m) for m in range(6)], axis=1)
+        return cls.from_power(float(knots[1] - knots[0]), power)
+
+    @property
+    def duration_s(self) -> float:
+        """The end of the last piece."""
+        return float(self.h * self.coeffs.shape[0])
+
+    def power(self) -> FloatArray:
+        """The position's power coefficients ``(n, 6, 3)``."""
+        out: FloatArray = self.coeffs[:, :, 0:3]
+        return out
+
+    def evaluate(self, tau: FloatArray) -> FloatArray:
+        """``(M, 12)``: p, v, a, j at local times ``tau`` in ``[0, duration]``."""
+        k = np.minimum((tau * (1.0 / self.h)).astype(np.int64), self.coeffs.shape[0] - 1)
+        powers = (tau - k * self.h)[:, None] ** _POWERS
+        out: FloatArray = np.matmul(powers[:, None, :], self.coeffs[k])[:, 0, :]
+        return out
+
+
+def _power_ratio(power: FloatArray, h: float, limits: ReferenceLimits) -> float:
+    """``max(sqrt(a / a_lim), (j / j_lim)^(1/3))`` over pieces ``(n, 6, 3)`` of length ``h`` and
+    every axis, exact: on a piece the jerk is a quadratic (extreme at an end or its vertex) and
+    the acceleration a cubic (extreme at an end or a root of the jerk)."""
+    c2, c3, c4, c5 = power[:, 2], power[:, 3], power[:, 4], power[:, 5]
+    safe5 = np.where(np.abs(c5) > TINY, c5, TINY)
+    vertex = np.clip(-c4 / (5.0 * safe5), 0.0, h)
+    disc = np.sqrt(np.maximum((24.0 * c4) ** 2 - 4.0 * (60.0 * c5) * (6.0 * c3), 0.0))
+    roots = [np.clip((-24.0 * c4 + sign * disc) / (120.0 * safe5), 0.0, h) for sign in (-1, 1)]
+    zero, end = np.zeros_like(c3), np.full_like(c3, h)
+    xj = np.stack([zero, end, vertex])
+    xa = np.stack([zero, end, *roots])
+    jerk = 6.0 * c3 + 24.0 * c4 * xj + 60.0 * c5 * xj**2
+    acc = 2.0 * c2 + 6.0 * c3 * xa + 12.0 * c4 * xa**2 + 20.0 * c5 * xa**3
+    a_lo, a_hi = limits.ref_acc_z_m_s2
+    ratio_a = max(
+        float(np.abs(acc[..., :2]).max(initial=0.0)) / limits.ref_acc_xy_m_s2,
+        float(acc[..., 2].max(initial=0.0)) / a_hi,
+        float(acc[..., 2].min(initial=0.0)) / a_lo,
+    )
+    ratio_j = float(np.abs(jerk).max(initial=0.0)) / limits.ref_jerk_m_s3
+    return max(float(np.sqrt(ratio_a)), float(np.cbrt(ratio_j)))
+
+
+def _shifted(coeffs: FloatArray, t_left: FloatArray) -> FloatArray:
+    """The polynomial ``sum_k c_k tau^k`` re-expanded about each ``t_left``: ``(n, 6, 3)``."""
+    out = np.zeros((t_left.size, 6, coeffs.shape[1]))
+    for m in range(6):
+        for k in range(m, 6):
+            out[:, m] += comb(k, m) * coeffs[k][None, :] * (t_left ** (k - m))[:, None]
+    return out
+
+
+# ----------------------------------------------------------------------------- the reference
 
 
 @dataclass(frozen=True, eq=False)
@@ -285,22 +673,21 @@ class Trajectory:
 
     t0_s: float
     duration_s: float
-    spline: BSpline
-    """Local time ``t - t0_s`` -> position (quintic, exact derivatives)."""
+    pieces: _Pieces
+    """Local time ``t - t0_s`` -> p, v, a, j (quintic pieces, the replan blend included)."""
+    goal: FloatArray
     blend_s: float
-    blend_coeffs: FloatArray
-    """``(6, 3)`` power-series coefficients of the replan blend ``e(tau)``, tau < blend_s."""
+    """How long the replan blend ``e(tau)`` lasts (0 without one)."""
     planned_xy: FloatArray
     """``(N, 2)`` the planned polyline the corridor refers to."""
     terrain: Terrain
     clearance_m: float
     time_stretch: float
-    """The uniform stretch of step 4 (1.0 when the limits held on the first try)."""
+    """The uniform stretch of step 4 (1.0 when the local corrections sufficed)."""
     floor_times_s: FloatArray
     floor_table_m: FloatArray
-    """The floor under the reference on a time grid (local time), for ``floor_bound_m``: each value
-    is taken with the bound widened by the largest step between grid samples, so the linear
-    interpolation between two samples never falls below the floor of any point between them."""
+    """The floor under the reference at the knots (local time): its linear interpolation between
+    two knots never falls below the floor of any point of the reference between them."""
     floor_bound_m: float
 
     @property
@@ -311,30 +698,17 @@ class Trajectory:
     @property
     def goal_m(self) -> FloatArray:
         """The reference's final position (the goal at the smoothed height)."""
-        return np.asarray(self.spline(self.duration_s), dtype=np.float64)
+        return self.goal.copy()
 
     def sample_many(self, t_s: ArrayLike) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-        """``(p, v, a, j)``, each ``(M, 3)``, at the times ``t_s`` (vectorised)."""
+        """``(p, v, a, j)``, each ``(M, 3)``, at the times ``t_s`` (one table lookup)."""
         t = np.atleast_1d(np.asarray(t_s, dtype=np.float64)) - self.t0_s
-        tau = np.clip(t, 0.0, self.duration_s)
-        p, v, a, j = _spline_eval(self.spline, tau)
+        out = self.pieces.evaluate(np.clip(t, 0.0, self.duration_s))
         after = t >= self.duration_s
-        v[after] = 0.0
-        a[after] = 0.0
-        j[after] = 0.0
-        in_blend = tau < self.blend_s
-        if in_blend.any():
-            tb = tau[in_blend]
-            c = self.blend_coeffs
-            powers = np.stack([tb**k for k in range(6)], axis=1)
-            p[in_blend] += powers @ c
-            d1 = np.array([k * c[k] for k in range(1, 6)])
-            v[in_blend] += powers[:, :5] @ d1
-            d2 = np.array([k * (k - 1) * c[k] for k in range(2, 6)])
-            a[in_blend] += powers[:, :4] @ d2
-            d3 = np.array([k * (k - 1) * (k - 2) * c[k] for k in range(3, 6)])
-            j[in_blend] += powers[:, :3] @ d3
-        return p, v, a, j
+        if after.any():
+            out[after, 0:3] = self.goal
+            out[after, 3:] = 0.0
+        return out[:, 0:3], out[:, 3:6], out[:, 6:9], out[:, 9:12]
 
     def sample(self, t_s: float) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
         """``(p, v, a, j)``, each ``(3,)``, at time ``t_s``."""
@@ -349,7 +723,7 @@ class Trajectory:
         self, t0_s: float, dt_s: float, horizon: int, tracking_bound_m: float
     ) -> ReferenceWindow:
         """Rows ``k = 0..horizon`` at ``t0_s + k dt_s`` with the floor under the reference."""
-        ts = t0_s + dt_s * np.arange(horizon + 1)
+        ts: FloatArray = t0_s + dt_s * np.arange(horizon + 1, dtype=np.float64)
         p, v, a, _ = self.sample_many(ts)
         return ReferenceWindow(
             t0_s=t0_s,
@@ -360,11 +734,11 @@ class Trajectory:
             floor_z_m=self._floor_at(ts, p, tracking_bound_m),
         )
 
-    def _floor_at(self, ts: ArrayLike, p: FloatArray, tracking_bound_m: float) -> FloatArray:
+    def _floor_at(self, ts: FloatArray, p: FloatArray, tracking_bound_m: float) -> FloatArray:
         if tracking_bound_m > self.floor_bound_m:
             return self.floor_z_m(p[:, 0], p[:, 1], tracking_bound_m)
-        local = np.asarray(ts, dtype=np.float64) - self.t0_s
-        return np.interp(local, self.floor_times_s, self.floor_table_m)
+        out: FloatArray = np.interp(ts - self.t0_s, self.floor_times_s, self.floor_table_m)
+        return out
 
     def path_deviation_m(self, xy_m: FloatArray) -> FloatArray:
         """Horizontal distance of points ``(2,)`` or ``(M, 2)`` from the planned polyline."""
@@ -410,12 +784,144 @@ def _segment_distance(a: FloatArray, b: FloatArray, p: FloatArray) -> FloatArray
     return out
 
 
-def _blend_coeffs(e0: FloatArray, v0: FloatArray, a0: FloatArray, T: float) -> FloatArray:
-    """Quintic ``e`` with ``(e, e', e'')(0) = (e0, v0, a0)`` and ``(e, e', e'')(T) = 0``."""
-    c3 = (-20 * e0 - 12 * v0 * T - 3 * a0 * T**2) / (2 * T**3)
-    c4 = (30 * e0 + 16 * v0 * T + 3 * a0 * T**2) / (2 * T**4)
-    c5 = (-12 * e0 - 6 * v0 * T - a0 * T**2) / (2 * T**5)
-    return np.stack([e0, v0, a0 / 2, c3, c4, c5])
+# ----------------------------------------------------------------------------- replan blend
+
+
+def _blend_coeffs(e0: FloatArray, v0: FloatArray, a0: FloatArray, T: FloatArray) -> FloatArray:
+    """Quintics ``e`` with ``(e, e', e'')(0) = (e0, v0, a0)`` and ``(e, e', e'')(T) = 0``:
+    ``(K, 6, 3)`` power coefficients, one set per duration in ``T`` ``(K,)``."""
+    t = T[:, None]
+    c3 = (-20 * e0 - 12 * v0 * t - 3 * a0 * t**2) / (2 * t**3)
+    c4 = (30 * e0 + 16 * v0 * t + 3 * a0 * t**2) / (2 * t**4)
+    c5 = (-12 * e0 - 6 * v0 * t - a0 * t**2) / (2 * t**5)
+    base = np.broadcast_to(np.stack([e0, v0, a0 / 2]), (T.size, 3, 3))
+    return np.concatenate([base, np.stack([c3, c4, c5], axis=1)], axis=1)
+
+
+def _initial_ratio(a0: FloatArray, limits: ReferenceLimits) -> float:
+    """``sqrt(a / a_lim)`` of the replan's initial acceleration (a blend can do no better)."""
+    a_lo, a_hi = limits.ref_acc_z_m_s2
+    ratio = max(float(np.abs(a0[:2]).max()) / limits.ref_acc_xy_m_s2, a0[2] / a_hi, a0[2] / a_lo)
+    return float(np.sqrt(max(ratio, 0.0)))
+
+
+def _blend(
+    pieces: _Pieces,
+    goal: FloatArray,
+    initial: tuple[FloatArray, FloatArray, FloatArray],
+    limits: ReferenceLimits,
+) -> tuple[_Pieces, float]:
+    """The pieces with the replan blend added, and its duration ``T_b``: the shortest of
+    ``BLEND_MIN_S * BLEND_GROWTH^k`` (rounded up to the knots) whose sum with the base keeps the
+    limits. Every candidate is sampled in one vectorised pass; the first that passes is folded
+    into the pieces (``e`` re-expanded about each knot) and checked exactly."""
+    p0, v0, a0 = (np.asarray(x, dtype=np.float64).reshape(3) for x in initial)
+    start = pieces.evaluate(np.zeros(1))[0]
+    e0, ev0, ea0 = p0 - start[0:3], v0 - start[3:6], a0 - start[6:9]
+    h = pieces.h
+    candidates = np.unique(np.ceil(BLEND_MIN_S * BLEND_GROWTH ** np.arange(BLEND_TRIES) / h) * h)
+    coeffs = _blend_coeffs(e0, ev0, ea0, candidates)
+    u = np.linspace(0.0, 1.0, BLEND_SAMPLES)[1:]
+    tau = candidates[:, None] * u[None, :]
+    base = pieces.evaluate(np.minimum(tau, pieces.duration_s).reshape(-1))
+    on = (tau <= pieces.duration_s).reshape(-1, 1)
+    powers = tau[..., None] ** np.arange(4)
+    d2 = coeffs[:, 2:, :] * np.array([2.0, 6.0, 12.0, 20.0])[None, :, None]
+    d3 = coeffs[:, 3:, :] * np.array([6.0, 24.0, 60.0])[None, :, None]
+    acc = base[:, 6:9] * on + np.einsum("kum,kmc->kuc", powers, d2).reshape(-1, 3)
+    jerk = base[:, 9:12] * on + np.einsum("kum,kmc->kuc", powers[..., :3], d3).reshape(-1, 3)
+    allowed = max(1.0, _initial_ratio(a0, limits)) * (1.0 + 1e-9)
+    sampled = _axis_ratio(acc, jerk, limits).reshape(candidates.size, -1).max(axis=1)
+    power = pieces.power()
+    n_max = round(float(candidates[-1]) / h)
+    if n_max > power.shape[0]:
+        rest = np.zeros((n_max - power.shape[0], 6, 3))
+        rest[:, 0, :] = goal
+        power = np.concatenate([power, rest])
+    order = [*np.flatnonzero(sampled <= allowed), candidates.size - 1]
+    for k in order:
+        n_blend = round(float(candidates[k]) / h)
+        blended = power.copy()
+        left: FloatArray = np.arange(n_blend, dtype=np.float64) * h
+        blended[:n_blend] += _shifted(coeffs[k], left)
+        if k == order[-1] or _power_ratio(blended[:n_blend], h, limits) <= allowed:
+            break
+    keep = max(n_blend, pieces.coeffs.shape[0])
+    return _Pieces.from_power(h, blended[:keep]), float(candidates[k])
+
+
+def _floor_table(
+    pieces: _Pieces,
+    s_knots: FloatArray,
+    s_grid: FloatArray,
+    floor_s: FloatArray,
+    blend_s: float,
+    exact_floor: Callable[[FloatArray, float], FloatArray],
+    bound_m: float,
+) -> FloatArray:
+    """The floor at the knots, such that its linear interpolation bounds the floor of every
+    point of the reference between two knots.
+
+    On the curve the floor between samples is at most the linear interpolation ``F(s)`` of the
+    samples ``floor_s`` (their search radius is grown by the spacing), so over the knot interval
+    ``[s_k, s_k+1]`` it is at most ``M_k = max(F(s_k), F(s_k+1), floor_s inside)``; knot k takes
+    ``max(M_k-1, M_k)``. During the blend (off the curve) it is exact at the knot with the radius
+    grown by the largest step between knots.
+    """
+    inner = np.searchsorted(s_grid, s_knots, side="right")
+    ends = np.interp(s_knots, s_grid, floor_s)
+    padded = np.append(floor_s, -np.inf)
+    within = np.maximum.reduceat(padded, np.minimum(inner, floor_s.size))[:-1]
+    within = np.where(inner[1:] > inner[:-1], within, -np.inf)
+    interval = np.maximum(np.maximum(ends[:-1], ends[1:]), within)
+    table = np.concatenate([[interval[0]], np.maximum(interval[:-1], interval[1:]), [interval[-1]]])
+    n_blend = round(blend_s / pieces.h)
+    if n_blend > 0:
+        p = pieces.evaluate(np.minimum(np.arange(n_blend + 2) * pieces.h, pieces.duration_s))
+        step = float(np.linalg.norm(np.diff(p[:, :2], axis=0), axis=1).max(initial=0.0))
+        exact = exact_floor(p[:-1], bound_m + step)
+        table[:n_blend] = exact[:n_blend]
+        table[n_blend] = max(float(table[n_blend]), float(exact[n_blend]))
+    return table
+
+
+# ----------------------------------------------------------------------------- the build
+
+
+def _extended_back(
+    polyline: FloatArray, initial: tuple[FloatArray, FloatArray, FloatArray] | None
+) -> FloatArray:
+    """The polyline the geometry is built on: extended backwards along its first segment to the
+    foot of a replan's start when that lies behind the path's start."""
+    if initial is None:
+        return polyline
+    p0 = np.asarray(initial[0], dtype=np.float64).reshape(3)[:2]
+    direction = polyline[1] - polyline[0]
+    direction = direction / np.hypot(*direction)
+    along = float((p0 - polyline[0]) @ direction)
+    if along >= -DS_M:
+        return polyline
+    return np.vstack([polyline[0] + along * direction, polyline])
+
+
+def _start_state(
+    xy: FloatArray,
+    s: FloatArray,
+    d1: FloatArray,
+    v_lim: FloatArray,
+    initial: tuple[FloatArray, FloatArray, FloatArray],
+) -> tuple[int, float]:
+    """The sample of the curve nearest the replan's start (within its first metres) and the
+    speed of the initial velocity along the curve there, ``v0 . c' / |c'|^2``, within
+    ``[0, v_lim]``."""
+    p0 = np.asarray(initial[0], dtype=np.float64).reshape(3)
+    v0 = np.asarray(initial[1], dtype=np.float64).reshape(3)
+    reach = int(np.searchsorted(s, SEARCH_START_M + float(np.hypot(*(xy[0] - p0[:2])))))
+    head = xy[: max(reach, 1)]
+    first = min(int(np.argmin(np.hypot(head[:, 0] - p0[0], head[:, 1] - p0[1]))), s.size - 3)
+    tangent = d1[first]
+    speed = float(v0 @ tangent) / float(tangent @ tangent)
+    return first, float(np.clip(speed, 0.0, v_lim[first]))
 
 
 def build_trajectory(
@@ -428,106 +934,80 @@ def build_trajectory(
     initial: tuple[FloatArray, FloatArray, FloatArray] | None = None,
     t0_s: float = 0.0,
 ) -> Trajectory:
-    """The reference for ``path`` (module docstring, steps 1-4 and the replan blend)."""
+    """The reference for ``path`` (module docstring: steps 1-4 and the replan blend)."""
     planned_xy = np.asarray(path.waypoints_m, dtype=np.float64)[:, :2]
     if planned_xy.ndim != 2 or planned_xy.shape[0] < 1 or not np.isfinite(planned_xy).all():
         raise InputError("reference: the path needs at least one finite waypoint")
+    if initial is not None and not all(np.isfinite(np.asarray(x)).all() for x in initial):
+        raise InputError("reference: the initial state must be finite")
     keep = np.concatenate([[True], np.hypot(*np.diff(planned_xy, axis=0).T) > 1e-9])
     planned_xy = planned_xy[keep]
     if planned_xy.shape[0] == 1:
         planned_xy = np.vstack([planned_xy, [*planned_xy, DS_M, 0.0]])
-    xy = _smooth_xy(planned_xy, limits, no_fly, blocks)
-    s = np.arange(xy.shape[0]) * (float(np.hypot(*np.diff(xy, axis=0).T).sum()) / (xy.shape[0] - 1))
-    ds = float(s[1] - s[0])
-    floor = terrain.max_height_within(xy[:, 0], xy[:, 1], limits.tracking_bound_m + ds / 2)
-    half_z = max(round(max(Z_SMOOTH_MIN_HALF_M, Z_SMOOTH_HALF_S * limits.speed_m_s) / ds), 1)
-    z = _lift_above(floor + clearance_m, half_z) + Z_MARGIN_M
+    # steps 1 and 2: the geometry c(s) = (x, y, z), s the horizontal arc length
+    xy = _smooth_xy(_extended_back(planned_xy, initial), limits, no_fly, blocks)
+    ds = float(np.hypot(*np.diff(xy, axis=0).T).sum()) / (xy.shape[0] - 1)
+    s = np.arange(xy.shape[0]) * ds
+    radius = limits.tracking_bound_m + ds + FLOOR_EPS_M
+    floor = terrain.max_height_within(xy[:, 0], xy[:, 1], radius) + clearance_m
+    z = _vertical_envelope(floor, ds, limits) + Z_MARGIN_M
     geometry = CubicSpline(s, np.column_stack([xy, z]), axis=0)
-    d1, d2, d3 = (np.asarray(geometry(s, nu)) for nu in (1, 2, 3))
-    kappa = np.abs(d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]) / np.maximum(
-        np.hypot(d1[:, 0], d1[:, 1]) ** 3, 1e-12
-    )
-    dkappa = np.abs(np.gradient(kappa, ds))
-    a_lo, a_hi = limits.ref_acc_z_m_s2
-    a_xy = limits.ref_acc_xy_m_s2
-    jerk = limits.ref_jerk_m_s3
-    slope = float(np.abs(d1[:, 2]).max())
-    a_t = min(0.5 * a_xy, 0.5 * min(-a_lo, a_hi) / max(slope, 1.0))
-    j_share = jerk / 3.0
-    tiny = 1e-12
-    v_lim = np.minimum.reduce(
-        [
-            limits.speed_m_s / np.linalg.norm(d1, axis=1),
-            np.sqrt(0.5 * a_xy / np.maximum(kappa, tiny)),
-            np.cbrt(j_share / np.maximum(dkappa, tiny)),
-            np.sqrt(0.5 * min(-a_lo, a_hi) / np.maximum(np.abs(d2[:, 2]), tiny)),
-            np.cbrt(j_share / np.maximum(np.abs(d3[:, 2]), tiny)),
-        ]
-    )
-    s_t, duration = _timing_law(s, v_lim, a_t, j_share, limits.speed_m_s)
-    grid = np.arange(s_t.size) * DT_TABLE_S
-    table = np.asarray(geometry(s_t))
-    rest = [(1, np.zeros(3)), (2, np.zeros(3))]
-    spline = make_interp_spline(grid, table, k=5, bc_type=(rest, rest), axis=0)
-    check = np.linspace(0.0, duration, 2 * grid.size)
-    stretch = _axis_excess(spline(check, 2), spline(check, 3), limits)
-    if stretch > 1.0:
-        spline = BSpline(spline.t * stretch, spline.c, spline.k, axis=0)
-        duration *= stretch
-    blend_s, coeffs = 0.0, np.zeros((6, 3))
+    d1, d2, d3 = (np.asarray(geometry(s, nu), dtype=np.float64) for nu in (1, 2, 3))
+    # step 3, corrected by step 4's finite differences
+    v_lim = _speed_limits(d1, d2, d3, limits)
+    a_t = _tangential_acceleration(d1, d2, v_lim, limits)
+    first, v_start = 0, 0.0
     if initial is not None:
-        blend_s, coeffs = _choose_blend(spline, duration, initial, limits)
-        duration = max(duration, blend_s)
-    floor_times = np.arange(0.0, duration + DT_TABLE_S, DT_TABLE_S)
-    partial = Trajectory(
-        t0_s=0.0,
-        duration_s=duration,
-        spline=spline,
+        first, v_start = _start_state(xy, s, d1, v_lim, initial)
+    v_lim, a_t = v_lim[first:], a_t[first:]
+    j_t = J_TANGENT_SHARE * limits.ref_jerk_m_s3
+    for _ in range(CHECK_ROUNDS):
+        timing = _timing_law(ds, v_lim, a_t, j_t, v_start)
+        table = np.asarray(geometry(s[first] + timing.s_m), dtype=np.float64)
+        excess = _table_excess(table, timing.s_m, v_lim.size, ds, limits)
+        if excess.max() <= 1.0:
+            break
+        excess = np.where(excess > 1.0, excess * (1.0 + CORRECTION_MARGIN), 1.0)
+        v_lim = v_lim / excess
+        a_t = np.maximum(a_t / excess**2, A_TANGENT_MIN_M_S2)
+    # step 4: the quintic time table as pieces
+    knots: FloatArray = np.arange(table.shape[0], dtype=np.float64) * DT_TABLE_S
+    c2 = np.asarray(geometry(s[first], 2), dtype=np.float64)
+    start_v = d1[first] * timing.speed0_m_s
+    start_a = c2 * timing.speed0_m_s**2 + d1[first] * timing.accel0_m_s2
+    zero = np.zeros(3)
+    bc = ([(1, start_v), (2, start_a)], [(1, zero), (2, zero)])
+    pieces = _Pieces.from_spline(knots, make_interp_spline(knots, table, k=5, bc_type=bc, axis=0))
+    stretch = max(1.0, _power_ratio(pieces.power(), pieces.h, limits))
+    if stretch > 1.0:
+        power = pieces.power() * (stretch ** -np.arange(6.0))[None, :, None]
+        pieces = _Pieces.from_power(pieces.h * stretch, power)
+    goal = table[-1].copy()
+    blend_s = 0.0
+    if initial is not None:
+        pieces, blend_s = _blend(pieces, goal, initial, limits)
+    count = pieces.coeffs.shape[0] + 1
+    s_knots = np.concatenate([timing.s_m, np.full(count, timing.s_m[-1])])[:count]
+    floor_table = _floor_table(
+        pieces,
+        s_knots,
+        s[first:] - s[first],
+        floor[first:],
+        blend_s,
+        lambda p, r: terrain.max_height_within(p[:, 0], p[:, 1], r) + clearance_m,
+        limits.tracking_bound_m,
+    )
+    return Trajectory(
+        t0_s=t0_s,
+        duration_s=pieces.duration_s,
+        pieces=pieces,
+        goal=goal,
         blend_s=blend_s,
-        blend_coeffs=coeffs,
         planned_xy=planned_xy,
         terrain=terrain,
         clearance_m=clearance_m,
         time_stretch=stretch,
-        floor_times_s=floor_times,
-        floor_table_m=np.zeros_like(floor_times),
-        floor_bound_m=-1.0,
-    )
-    grid_p = partial.sample_many(floor_times)[0]
-    step = float(np.linalg.norm(np.diff(grid_p, axis=0), axis=1).max(initial=0.0))
-    floor_table = partial.floor_z_m(grid_p[:, 0], grid_p[:, 1], limits.tracking_bound_m + step)
-    return replace(
-        partial,
-        t0_s=t0_s,
+        floor_times_s=np.arange(count) * pieces.h,
         floor_table_m=floor_table,
         floor_bound_m=limits.tracking_bound_m,
     )
-
-
-def _choose_blend(
-    spline: BSpline,
-    duration: float,
-    initial: tuple[FloatArray, FloatArray, FloatArray],
-    limits: ReferenceLimits,
-) -> tuple[float, FloatArray]:
-    """The shortest ``T_b`` of ``BLEND_MIN_S * BLEND_GROWTH^k`` whose blend keeps the limits."""
-    p0, v0, a0 = (np.asarray(x, dtype=np.float64).reshape(3) for x in initial)
-    r = np.asarray(spline(0.0))
-    dr = np.asarray(spline(0.0, 1))
-    ddr = np.asarray(spline(0.0, 2))
-    T = BLEND_MIN_S
-    for _ in range(BLEND_TRIES):
-        coeffs = _blend_coeffs(p0 - r, v0 - dr, a0 - ddr, T)
-        tau = np.linspace(0.0, T, 200)
-        base = np.clip(tau, 0.0, duration)
-        acc = np.asarray(spline(base, 2)) * (tau <= duration)[:, None]
-        jerk = np.asarray(spline(base, 3)) * (tau <= duration)[:, None]
-        powers = np.stack([tau**k for k in range(4)], axis=1)
-        acc = acc + powers @ np.array([k * (k - 1) * coeffs[k] for k in range(2, 6)])
-        jerk = jerk + powers[:, :3] @ np.array(
-            [k * (k - 1) * (k - 2) * coeffs[k] for k in range(3, 6)]
-        )
-        if _axis_excess(acc[1:], jerk, limits) <= 1.0:
-            break
-        T *= BLEND_GROWTH
-    return T, coeffs

@@ -1,22 +1,25 @@
 """``simulate`` on the bundled mission: every constraint on every row, against oracles here.
 
 The bounds are recomputed in this file from Table 3.1 and the thrust limit (3.2); the corridor is
-the horizontal distance from the planned polyline computed here segment by segment.
+the horizontal distance from the planned polyline computed here segment by segment; the height
+above terrain is the log's own position against scipy's bilinear interpolation of the grid.
 """
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 from pathlib import Path
 
 import numpy as np
 import pytest
+from scipy.interpolate import RegularGridInterpolator
 
 from mission_service.config import Config, load_config
 from mission_service.core.metrics import LogRow
 from mission_service.mission_setup import load_mission
-from mission_service.simulate import OfflineResult, run_offline
+from mission_service.simulate import Model, OfflineResult, run_offline
 from mission_service.types import GRAVITY_M_S2
 
 pytestmark = pytest.mark.slow
@@ -26,6 +29,12 @@ CONFIG = Path(__file__).resolve().parents[2] / "configs" / "default.toml"
 def _config(**mission: float) -> Config:
     env = {f"MISSION_MISSION__{k.upper()}": str(v) for k, v in mission.items()}
     return load_config(CONFIG, environ=env)
+
+
+@functools.cache
+def _flight(speed_m_s: float, model: Model) -> OfflineResult:
+    """One offline flight per speed and model, shared by the tests below."""
+    return run_offline(_config(speed_m_s=speed_m_s), model)
 
 
 def _distance_to_polyline(xy: np.ndarray, poly: np.ndarray) -> float:
@@ -71,8 +80,8 @@ def _errors(rows: list[LogRow]) -> tuple[float, float]:
 
 
 def test_ideal_model_at_2_m_s_tracks_within_a_tenth_of_a_metre() -> None:
-    cfg = _config()
-    result = run_offline(cfg, "ideal")
+    cfg = _config(speed_m_s=2.0)
+    result = _flight(2.0, "ideal")
     _check_every_row(result, cfg)
     max_err, rms = _errors(result.rows)
     assert max_err <= 0.10 and rms <= 0.04, (max_err, rms)
@@ -82,7 +91,7 @@ def test_ideal_model_at_2_m_s_tracks_within_a_tenth_of_a_metre() -> None:
 
 def test_ideal_model_at_5_m_s() -> None:
     cfg = _config(speed_m_s=5.0)
-    result = run_offline(cfg, "ideal")
+    result = _flight(5.0, "ideal")
     _check_every_row(result, cfg)
     max_err, _ = _errors(result.rows)
     assert max_err <= 0.25, max_err
@@ -90,9 +99,30 @@ def test_ideal_model_at_5_m_s() -> None:
     assert max(speeds) > 2.5  # it really flies faster than the 2 m/s mission
 
 
+@pytest.mark.parametrize(
+    ("speed_m_s", "speed_share", "height_above_clearance_m"), [(2.0, 0.8, 1.5), (5.0, 0.7, 4.0)]
+)
+def test_ideal_model_flies_the_asked_speed_low_over_the_terrain(
+    speed_m_s: float, speed_share: float, height_above_clearance_m: float
+) -> None:
+    cfg = _config(speed_m_s=speed_m_s)
+    result = _flight(speed_m_s, "ideal")
+    terrain = load_mission(cfg).terrain
+    xs = terrain.origin_x_m + terrain.dx_m * np.arange(terrain.nx)
+    ys = terrain.origin_y_m + terrain.dy_m * np.arange(terrain.ny)
+    bilinear = RegularGridInterpolator((ys, xs), terrain.heights_m, method="linear")
+    track = [r for r in result.rows if r.phase == "track"]
+    speed = np.median([math.sqrt(r.vx**2 + r.vy**2 + r.vz**2) for r in track])
+    above = np.array([r.z for r in track]) - bilinear(np.array([[r.y, r.x] for r in track]))
+    assert speed >= speed_share * speed_m_s, speed
+    assert above.mean() <= cfg.mission.clearance_m + height_above_clearance_m, above.mean()
+    assert result.summary["max_path_deviation_m"] <= 0.5
+    assert result.summary["constraint_violations"] == 0
+
+
 def test_rigid_model_with_the_stub_physics_and_frame_conversion() -> None:
-    cfg = _config()
-    result = run_offline(cfg, "rigid")
+    cfg = _config(speed_m_s=2.0)
+    result = _flight(2.0, "rigid")
     _check_every_row(result, cfg)
     max_err, _ = _errors(result.rows)
     assert max_err <= 0.4, max_err

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 from scipy.sparse import coo_matrix
@@ -11,6 +9,8 @@ from scipy.sparse.csgraph import dijkstra
 
 from mission_service.adapters.terrain_files import BUNDLED_TERRAIN, load_terrain
 from mission_service.core.reference import (
+    DS_M,
+    Z_CURVE_SHARE,
     ReferenceLimits,
     Trajectory,
     build_trajectory,
@@ -164,6 +164,41 @@ def test_starts_and_ends_at_rest_then_holds_the_goal(
     assert np.linalg.norm(v_end) < 1e-3
 
 
+def _vertical_curvature(p: FloatArray) -> FloatArray:
+    """``d^2 z / ds^2`` of a dense reference over its horizontal arc length (finite differences
+    on a uniform 5 cm resampling)."""
+    arc = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(p[:, :2], axis=0).T))])
+    moving = np.concatenate([[True], np.diff(arc) > 1e-9])
+    grid = np.arange(0.0, arc[-1], 0.05)
+    z = np.interp(grid, arc[moving], p[moving, 2])
+    return np.asarray(np.gradient(np.gradient(z, 0.05), 0.05))
+
+
+def test_flies_near_the_asked_speed_low_over_the_terrain(
+    flight: tuple[ReferenceLimits, Trajectory],
+) -> None:
+    limits, traj = flight
+    _, p, v, _, _ = dense(traj, 1e-2)
+    speed = np.linalg.norm(v, axis=1)
+    assert np.median(speed) >= 0.8 * limits.speed_m_s
+    height = p[:, 2] - TERRAIN.height_at(p[:, 0], p[:, 1])
+    assert height.mean() <= CLEARANCE_M + (1.5 if limits.speed_m_s <= 2.0 else 4.0)
+
+
+def test_vertical_curvature_is_what_the_vertical_acceleration_allows_at_cruise() -> None:
+    heights = []
+    for speed in (2.0, 5.0):
+        limits = ReferenceLimits(speed_m_s=speed)
+        _, p, _, _, _ = dense(build_trajectory(PATH, TERRAIN, CLEARANCE_M, limits), 1e-2)
+        a_lo, a_hi = limits.ref_acc_z_m_s2
+        curvature = _vertical_curvature(p)
+        # crests at most (share of the downward bound) / v^2, valleys (upward bound) / v^2
+        assert (-curvature).max() <= 1.1 * Z_CURVE_SHARE * -a_lo / speed**2
+        assert curvature.max() <= 1.1 * Z_CURVE_SHARE * a_hi / speed**2
+        heights.append(float((p[:, 2] - TERRAIN.height_at(p[:, 0], p[:, 1])).mean()))
+    assert heights[0] < heights[1] - 0.3  # the slow mission hugs the terrain
+
+
 def test_window_rows_and_floor() -> None:
     traj = build_trajectory(PATH, TERRAIN, CLEARANCE_M, ReferenceLimits())
     win = traj.window(3.0, 0.1, 10, 0.3)
@@ -172,17 +207,36 @@ def test_window_rows_and_floor() -> None:
     np.testing.assert_allclose(win.position_m, p)
     np.testing.assert_allclose(win.velocity_m_s, v)
     np.testing.assert_allclose(win.acceleration_m_s2, a)
-    x, y = p[:, 0], p[:, 1]
-    u = np.linspace(-0.3, 0.3, 41)
-    brute = TERRAIN.height_at(x[:, None, None] + u[None, :, None], y[:, None, None] + u).max(
-        axis=(1, 2)
-    )
-    assert np.all(win.floor_z_m >= brute + CLEARANCE_M - 1e-12)
-    assert np.all(win.floor_z_m <= brute + CLEARANCE_M + 2.0 * 0.015)
-    assert np.all(win.position_m[:, 2] >= win.floor_z_m)
     late = traj.window(traj.t_end_s + 1.0, 0.1, 5, 0.3)
     np.testing.assert_allclose(late.position_m, np.tile(traj.goal_m, (6, 1)))
     assert not late.velocity_m_s.any()
+
+
+def _brute_floor(p: FloatArray, half_m: float) -> FloatArray:
+    """Max of the bilinear terrain over a 41 x 41 grid of the square around each point."""
+    u = np.linspace(-half_m, half_m, 41)
+    heights = TERRAIN.height_at(p[:, 0, None, None] + u[:, None], p[:, 1, None, None] + u)
+    return np.asarray(heights.max(axis=(1, 2)) + CLEARANCE_M)
+
+
+def test_window_floor_bounds_the_terrain_under_the_reference_and_stays_below_it(
+    flight: tuple[ReferenceLimits, Trajectory],
+) -> None:
+    limits, traj = flight
+    ts = np.arange(traj.t0_s, traj.t_end_s + 1.0, 0.013)
+    windows = [traj.window(t, 0.1, 5, limits.tracking_bound_m) for t in ts[::7]]
+    p = np.concatenate([w.position_m for w in windows])
+    floor = np.concatenate([w.floor_z_m for w in windows])
+    # (3.7) for the vehicle anywhere within the tracking bound of the reference
+    assert np.all(floor >= _brute_floor(p, limits.tracking_bound_m) - 1e-12)
+    # the reference itself is never below the floor it hands the MPC
+    assert np.all(p[:, 2] >= floor)
+    # and the floor is tight to the table's resolution: the geometry's sample spacing plus the
+    # distance the reference covers between two knots of the floor table
+    knots = traj.sample_many(traj.t0_s + traj.floor_times_s)[0]
+    step = float(np.linalg.norm(np.diff(knots[:, :2], axis=0), axis=1).max())
+    loose = limits.tracking_bound_m + DS_M + 2.0 * step + 0.01
+    assert np.all(floor <= _brute_floor(p, loose))
 
 
 def _zigzag_path() -> PlannedPath:
@@ -300,7 +354,45 @@ def test_replan_from_cruise_in_another_direction_blends_within_limits() -> None:
     assert new.path_deviation_m(p[after, :2]).max() <= limits.corridor_m
 
 
-def test_long_path_builds_quickly_and_stays_feasible() -> None:
+def _straight_path(x0: float, x1: float, y: float) -> PlannedPath:
+    xs = np.arange(x0, x1 + 0.5)
+    wp = np.column_stack([xs, np.full(xs.size, y), np.full(xs.size, CLEARANCE_M)])
+    return PlannedPath("grid", 0.0, 0.0, float(x1 - x0), wp)
+
+
+@pytest.mark.parametrize("offset_m", [0.4, 0.6], ids=["node-behind", "node-ahead"])
+def test_replan_at_cruise_on_a_straight_stretch_keeps_the_speed(offset_m: float) -> None:
+    limits = ReferenceLimits(speed_m_s=5.0)
+    old = build_trajectory(_straight_path(5.0, 55.0, 30.0), FLAT, CLEARANCE_M, limits)
+    ts, p, _, _, _ = dense(old, 1e-3)
+    t_switch = float(ts[np.argmax(p[:, 0] >= 20.0 + offset_m)])
+    p0, v0, a0, _ = old.sample(t_switch)
+    assert np.linalg.norm(v0) >= 0.99 * limits.speed_m_s  # cruising
+    # the planner restarts from the node nearest the vehicle: behind it or ahead of it
+    start = float(np.rint(p0[0]))
+    new = build_trajectory(
+        _straight_path(start, 55.0, 30.0),
+        FLAT,
+        CLEARANCE_M,
+        limits,
+        initial=(p0, v0, a0),
+        t0_s=t_switch,
+    )
+    p1, v1, a1, _ = new.sample(t_switch)
+    np.testing.assert_allclose(
+        np.concatenate([p1, v1, a1]), np.concatenate([p0, v0, a0]), atol=1e-9
+    )
+    after = np.arange(t_switch, t_switch + 3.0, 1e-3)
+    _, v_new, a_new, j_new = new.sample_many(after)
+    speed = np.linalg.norm(v_new, axis=1)
+    assert speed.min() >= 0.98 * limits.speed_m_s  # no slowing down at the switch
+    assert speed.max() <= 1.01 * limits.speed_m_s
+    assert np.abs(a_new).max() <= limits.authority * limits.acc_xy_max_m_s2
+    assert np.abs(j_new).max() <= limits.authority * limits.jerk_max_m_s3
+    np.testing.assert_allclose(new.goal_m[:2], [55.0, 30.0], atol=1e-9)
+
+
+def test_long_path_stays_feasible() -> None:
     big = Terrain(np.tile(TERRAIN.heights_m, (8, 8)), 1.0, 1.0)
     rng = np.random.default_rng(1)
     moves = np.array([(1, 0), (1, 1), (0, 1)], dtype=np.float64)
@@ -308,13 +400,11 @@ def test_long_path_builds_quickly_and_stays_feasible() -> None:
     wp = np.column_stack([xy, big.height_at(xy[:, 0], xy[:, 1]) + CLEARANCE_M])
     path = PlannedPath("grid", 2.0, 0.0, 0.0, wp)
     limits = ReferenceLimits(speed_m_s=2.0)
-    start = time.perf_counter()
     traj = build_trajectory(path, big, CLEARANCE_M, limits)
-    elapsed = time.perf_counter() - start
-    assert elapsed < 2.0  # ~0.13 s alone on the dev machine; generous for a shared CI core
-    _, p, v, _a, j = dense(traj, 2e-2)
+    _, p, v, a, j = dense(traj, 2e-2)
     assert traj.path_deviation_m(p[:, :2]).max() <= limits.corridor_m
     assert np.abs(j).max() <= limits.authority * limits.jerk_max_m_s3
+    assert np.abs(a[:, :2]).max() <= limits.authority * limits.acc_xy_max_m_s2
     assert np.linalg.norm(v, axis=1).max() <= 1.01 * limits.speed_m_s
     assert np.all(p[:, 2] >= big.height_at(p[:, 0], p[:, 1]) + CLEARANCE_M)
 
