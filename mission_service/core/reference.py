@@ -92,15 +92,16 @@ DS_ENVELOPE_M = 0.2
 """Node spacing of the parabolic envelopes of step 2."""
 DT_TABLE_S = 0.08
 """Knot spacing of the quintic time table."""
-SMOOTH_LENGTH_M = 3.0
+SMOOTH_LENGTH_M = 4.0
 """Length scale ``L`` of the horizontal smoothing (step 1)."""
 ADMM_RHO = 1.0e4
-ADMM_RELAX = 1.6
+ADMM_RELAX = 1.8
 ADMM_MAX_ITERATIONS = 300
-ADMM_CHECK_EVERY = 5
 ADMM_TOLERANCE_M = 0.005
-"""The ADMM projects onto the corridor shrunk by this and stops once its smooth iterate is
-inside the corridor itself (and outside every keep-out)."""
+"""The ADMM projects onto the corridor shrunk by this much ..."""
+ADMM_SETTLED_M = 0.005
+"""... and stops once its projection moves by less than this in an iteration while its smooth
+iterate is inside the corridor itself and outside every keep-out."""
 CORRIDOR_MARGIN_M = 0.02
 """Part of the corridor kept free for the interpolating splines."""
 KEEP_OUT_MARGIN_M = 0.1
@@ -136,7 +137,7 @@ NEAR_SEGMENTS = 16
 BLEND_MIN_S = 0.2
 BLEND_GROWTH = 1.15
 BLEND_TRIES = 40
-BLEND_SAMPLES = 64
+BLEND_CHUNK = 6
 TINY = 1e-12
 _POWERS = np.arange(6.0)
 
@@ -322,16 +323,18 @@ def _smooth_xy(
     z = q.copy()
     u = np.zeros_like(q)
     p = q
-    for it in range(ADMM_MAX_ITERATIONS):
+    for _ in range(ADMM_MAX_ITERATIONS):
         rhs = fixed + ADMM_RHO * (z - u)
         rhs[[0, -1]] = q[[0, -1]]
         p, _ = lapack.dpbtrs(factor, rhs)
         v = ADMM_RELAX * p + (1.0 - ADMM_RELAX) * z + u
         d = v - q
         scale = np.minimum(1.0, inner / np.maximum(np.hypot(d[:, 0], d[:, 1]), TINY))
+        z_prev = z
         z = _keep_out(q + d * scale[:, None], zones, near_blocks, KEEP_OUT_MARGIN_M)
         u = v - z
-        if it % ADMM_CHECK_EVERY == ADMM_CHECK_EVERY - 1:
+        # settled (the projection moves by less than the tolerance) and feasible
+        if float(np.abs(z - z_prev).max()) <= ADMM_SETTLED_M:
             off = p - q
             inside = float(np.hypot(off[:, 0], off[:, 1]).max()) <= radius
             if inside and np.array_equal(_keep_out(p, zones, near_blocks, 0.0), p):
@@ -584,55 +587,62 @@ def _table_excess(
 
 @dataclass(frozen=True, eq=False)
 class _Pieces:
-    """A piecewise quintic on the uniform knots ``k * h``: ``coeffs[k, m, c]`` multiplies
-    ``x^m`` (``x = tau - k h``) in column ``c`` of ``(p, v, a, j)`` (12 columns)."""
+    """A piecewise quintic on the uniform knots ``k * h``, then at rest at its end: for
+    ``k < count``, ``coeffs[k, m, c]`` multiplies ``x^m`` (``x = tau - k h``) in column ``c`` of
+    ``(p, v, a, j)`` (12 columns); ``coeffs[count]`` is the end state at rest, for every later
+    ``tau``."""
 
     h: float
     coeffs: FloatArray
 
     @classmethod
-    def from_power(cls, h: float, power: FloatArray) -> _Pieces:
-        """From ``power[k, m, axis]``, the position's coefficients of ``x^m`` on piece k."""
-        coeffs = np.zeros((power.shape[0], 6, 12))
-        coeffs[:, :, 0:3] = power
+    def from_power(cls, h: float, power: FloatArray, end_m: FloatArray) -> _Pieces:
+        """From ``power[k, m, axis]``, the position's coefficients of ``x^m`` on piece k, and the
+        position held after the last piece."""
+        coeffs = np.zeros((power.shape[0] + 1, 6, 12))
+        coeffs[:-1, :, 0:3] = power
+        coeffs[-1, 0, 0:3] = end_m
         for order in range(1, 4):
             m = np.arange(6 - order)
             factor = np.prod([m + o for o in range(1, order + 1)], axis=0)
-            coeffs[:, : 6 - order, 3 * order : 3 * order + 3] = (
+            coeffs[:-1, : 6 - order, 3 * order : 3 * order + 3] = (
                 power[:, order:, :] * factor[None, :, None]
             )
         return cls(h, coeffs)
 
-    @classmethod
-    def from_spline(cls, knots: FloatArray, spline: BSpline) -> _Pieces:
-        """The pieces of a quintic spline on the uniform ``knots`` (Taylor at each left knot)."""
-        left = knots[:-1]
-        power = np.stack([np.asarray(spline(left, m)) / factorial(m) for m in range(6)], axis=1)
-        return cls.from_power(float(knots[1] - knots[0]), power)
+    @property
+    def count(self) -> int:
+        """The number of quintic pieces (the rest after them not counted)."""
+        return int(self.coeffs.shape[0] - 1)
 
     @property
     def duration_s(self) -> float:
         """The end of the last piece."""
-        return float(self.h * self.coeffs.shape[0])
-
-    def power(self) -> FloatArray:
-        """The position's power coefficients ``(n, 6, 3)``."""
-        out: FloatArray = self.coeffs[:, :, 0:3]
-        return out
+        return float(self.h * self.count)
 
     def evaluate(self, tau: FloatArray) -> FloatArray:
-        """``(M, 12)``: p, v, a, j at local times ``tau`` in ``[0, duration]``."""
-        k = np.minimum((tau * (1.0 / self.h)).astype(np.int64), self.coeffs.shape[0] - 1)
+        """``(M, 12)``: p, v, a, j at local times ``tau >= 0``."""
+        k = np.minimum((tau * (1.0 / self.h)).astype(np.int64), self.count)
         powers = (tau - k * self.h)[:, None] ** _POWERS
         out: FloatArray = np.matmul(powers[:, None, :], self.coeffs[k])[:, 0, :]
         return out
 
 
-def _power_ratio(power: FloatArray, h: float, limits: ReferenceLimits) -> float:
-    """``max(sqrt(a / a_lim), (j / j_lim)^(1/3))`` over pieces ``(n, 6, 3)`` of length ``h`` and
-    every axis, exact: on a piece the jerk is a quadratic (extreme at an end or its vertex) and
-    the acceleration a cubic (extreme at an end or a root of the jerk)."""
-    c2, c3, c4, c5 = power[:, 2], power[:, 3], power[:, 4], power[:, 5]
+def _power_of_spline(knots: FloatArray, spline: BSpline) -> FloatArray:
+    """Power coefficients ``(n, 6, 3)`` of a quintic spline's pieces between the ``knots``
+    (its Taylor coefficients at each left knot)."""
+    left = knots[:-1]
+    out: FloatArray = np.stack(
+        [np.asarray(spline(left, m)) / factorial(m) for m in range(6)], axis=1
+    )
+    return out
+
+
+def _piece_ratios(power: FloatArray, h: float, limits: ReferenceLimits) -> FloatArray:
+    """Per piece (``power[..., 6, 3]``, length ``h``), ``max(sqrt(a / a_lim), (j / j_lim)^(1/3))``
+    over its axes, exact: on a piece the jerk is a quadratic (extreme at an end or its vertex)
+    and the acceleration a cubic (extreme at an end or a root of the jerk)."""
+    c2, c3, c4, c5 = (power[..., m, :] for m in (2, 3, 4, 5))
     safe5 = np.where(np.abs(c5) > TINY, c5, TINY)
     vertex = np.clip(-c4 / (5.0 * safe5), 0.0, h)
     disc = np.sqrt(np.maximum((24.0 * c4) ** 2 - 4.0 * (60.0 * c5) * (6.0 * c3), 0.0))
@@ -640,24 +650,29 @@ def _power_ratio(power: FloatArray, h: float, limits: ReferenceLimits) -> float:
     zero, end = np.zeros_like(c3), np.full_like(c3, h)
     xj = np.stack([zero, end, vertex])
     xa = np.stack([zero, end, *roots])
-    jerk = 6.0 * c3 + 24.0 * c4 * xj + 60.0 * c5 * xj**2
+    jerk = np.abs(6.0 * c3 + 24.0 * c4 * xj + 60.0 * c5 * xj**2).max(axis=(0, -1))
     acc = 2.0 * c2 + 6.0 * c3 * xa + 12.0 * c4 * xa**2 + 20.0 * c5 * xa**3
     a_lo, a_hi = limits.ref_acc_z_m_s2
-    ratio_a = max(
-        float(np.abs(acc[..., :2]).max(initial=0.0)) / limits.ref_acc_xy_m_s2,
-        float(acc[..., 2].max(initial=0.0)) / a_hi,
-        float(acc[..., 2].min(initial=0.0)) / a_lo,
+    ratio_a = np.maximum.reduce(
+        [
+            np.abs(acc[..., :2]).max(axis=(0, -1)) / limits.ref_acc_xy_m_s2,
+            acc[..., 2].max(axis=0) / a_hi,
+            acc[..., 2].min(axis=0) / a_lo,
+        ]
     )
-    ratio_j = float(np.abs(jerk).max(initial=0.0)) / limits.ref_jerk_m_s3
-    return max(float(np.sqrt(ratio_a)), float(np.cbrt(ratio_j)))
+    out: FloatArray = np.maximum(
+        np.sqrt(np.maximum(ratio_a, 0.0)), np.cbrt(jerk / limits.ref_jerk_m_s3)
+    )
+    return out
 
 
 def _shifted(coeffs: FloatArray, t_left: FloatArray) -> FloatArray:
-    """The polynomial ``sum_k c_k tau^k`` re-expanded about each ``t_left``: ``(n, 6, 3)``."""
-    out = np.zeros((t_left.size, 6, coeffs.shape[1]))
+    """Polynomials ``sum_k c_k tau^k`` (``coeffs[..., 6, 3]``) re-expanded about each of the
+    ``t_left`` ``(n,)``: ``(..., n, 6, 3)``."""
+    out = np.zeros((*coeffs.shape[:-2], t_left.size, 6, coeffs.shape[-1]))
     for m in range(6):
         for k in range(m, 6):
-            out[:, m] += comb(k, m) * coeffs[k][None, :] * (t_left ** (k - m))[:, None]
+            out[..., m, :] += comb(k, m) * coeffs[..., None, k, :] * (t_left ** (k - m))[:, None]
     return out
 
 
@@ -702,12 +717,8 @@ class Trajectory:
 
     def sample_many(self, t_s: ArrayLike) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
         """``(p, v, a, j)``, each ``(M, 3)``, at the times ``t_s`` (one table lookup)."""
-        t = np.atleast_1d(np.asarray(t_s, dtype=np.float64)) - self.t0_s
-        out = self.pieces.evaluate(np.clip(t, 0.0, self.duration_s))
-        after = t >= self.duration_s
-        if after.any():
-            out[after, 0:3] = self.goal
-            out[after, 3:] = 0.0
+        tau = np.maximum(np.asarray(t_s, dtype=np.float64).reshape(-1) - self.t0_s, 0.0)
+        out = self.pieces.evaluate(tau)
         return out[:, 0:3], out[:, 3:6], out[:, 6:9], out[:, 9:12]
 
     def sample(self, t_s: float) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
@@ -806,48 +817,42 @@ def _initial_ratio(a0: FloatArray, limits: ReferenceLimits) -> float:
 
 
 def _blend(
-    pieces: _Pieces,
+    power: FloatArray,
+    h: float,
     goal: FloatArray,
     initial: tuple[FloatArray, FloatArray, FloatArray],
     limits: ReferenceLimits,
-) -> tuple[_Pieces, float]:
-    """The pieces with the replan blend added, and its duration ``T_b``: the shortest of
+) -> tuple[FloatArray, float]:
+    """The pieces ``power`` (knot spacing ``h``) with the replan blend added, and its duration
+    ``T_b``: the shortest of
     ``BLEND_MIN_S * BLEND_GROWTH^k`` (rounded up to the knots) whose sum with the base keeps the
-    limits. Every candidate is sampled in one vectorised pass; the first that passes is folded
-    into the pieces (``e`` re-expanded about each knot) and checked exactly."""
+    limits, checked exactly on the folded pieces (``e`` re-expanded about each knot),
+    ``BLEND_CHUNK`` candidates at a time."""
     p0, v0, a0 = (np.asarray(x, dtype=np.float64).reshape(3) for x in initial)
-    start = pieces.evaluate(np.zeros(1))[0]
-    e0, ev0, ea0 = p0 - start[0:3], v0 - start[3:6], a0 - start[6:9]
-    h = pieces.h
-    candidates = np.unique(np.ceil(BLEND_MIN_S * BLEND_GROWTH ** np.arange(BLEND_TRIES) / h) * h)
-    coeffs = _blend_coeffs(e0, ev0, ea0, candidates)
-    u = np.linspace(0.0, 1.0, BLEND_SAMPLES)[1:]
-    tau = candidates[:, None] * u[None, :]
-    base = pieces.evaluate(np.minimum(tau, pieces.duration_s).reshape(-1))
-    on = (tau <= pieces.duration_s).reshape(-1, 1)
-    powers = tau[..., None] ** np.arange(4)
-    d2 = coeffs[:, 2:, :] * np.array([2.0, 6.0, 12.0, 20.0])[None, :, None]
-    d3 = coeffs[:, 3:, :] * np.array([6.0, 24.0, 60.0])[None, :, None]
-    acc = base[:, 6:9] * on + np.einsum("kum,kmc->kuc", powers, d2).reshape(-1, 3)
-    jerk = base[:, 9:12] * on + np.einsum("kum,kmc->kuc", powers[..., :3], d3).reshape(-1, 3)
-    allowed = max(1.0, _initial_ratio(a0, limits)) * (1.0 + 1e-9)
-    sampled = _axis_ratio(acc, jerk, limits).reshape(candidates.size, -1).max(axis=1)
-    power = pieces.power()
-    n_max = round(float(candidates[-1]) / h)
-    if n_max > power.shape[0]:
-        rest = np.zeros((n_max - power.shape[0], 6, 3))
+    e0, ev0, ea0 = p0 - power[0, 0], v0 - power[0, 1], a0 - 2.0 * power[0, 2]
+    pieces_count = power.shape[0]
+    counts = np.unique(np.ceil(BLEND_MIN_S * BLEND_GROWTH ** np.arange(BLEND_TRIES) / h - 1e-9))
+    counts = counts.astype(np.int64)
+    if counts[-1] > power.shape[0]:
+        rest = np.zeros((counts[-1] - power.shape[0], 6, 3))
         rest[:, 0, :] = goal
         power = np.concatenate([power, rest])
-    order = [*np.flatnonzero(sampled <= allowed), candidates.size - 1]
-    for k in order:
-        n_blend = round(float(candidates[k]) / h)
-        blended = power.copy()
-        left: FloatArray = np.arange(n_blend, dtype=np.float64) * h
-        blended[:n_blend] += _shifted(coeffs[k], left)
-        if k == order[-1] or _power_ratio(blended[:n_blend], h, limits) <= allowed:
+    allowed = max(1.0, _initial_ratio(a0, limits)) * (1.0 + 1e-9)
+    for lo in range(0, counts.size, BLEND_CHUNK):
+        chunk = counts[lo : lo + BLEND_CHUNK]
+        n = int(chunk[-1])
+        coeffs = _blend_coeffs(e0, ev0, ea0, chunk * h)
+        blended = power[None, :n] + _shifted(coeffs, np.arange(n, dtype=np.float64) * h)
+        ratios = _piece_ratios(blended, h, limits)
+        ratios[np.arange(n)[None, :] >= chunk[:, None]] = 0.0
+        ok = np.flatnonzero(ratios.max(axis=1) <= allowed)
+        if ok.size or lo + BLEND_CHUNK >= counts.size:
+            pick = int(ok[0]) if ok.size else chunk.size - 1
+            n_blend = int(chunk[pick])
+            power = power.copy()
+            power[:n_blend] = blended[pick, :n_blend]
             break
-    keep = max(n_blend, pieces.coeffs.shape[0])
-    return _Pieces.from_power(h, blended[:keep]), float(candidates[k])
+    return power[: max(n_blend, pieces_count)], n_blend * h
 
 
 def _floor_table(
@@ -877,7 +882,7 @@ def _floor_table(
     table = np.concatenate([[interval[0]], np.maximum(interval[:-1], interval[1:]), [interval[-1]]])
     n_blend = round(blend_s / pieces.h)
     if n_blend > 0:
-        p = pieces.evaluate(np.minimum(np.arange(n_blend + 2) * pieces.h, pieces.duration_s))
+        p = pieces.evaluate(np.arange(n_blend + 2, dtype=np.float64) * pieces.h)
         step = float(np.linalg.norm(np.diff(p[:, :2], axis=0), axis=1).max(initial=0.0))
         exact = exact_floor(p[:-1], bound_m + step)
         table[:n_blend] = exact[:n_blend]
@@ -977,16 +982,18 @@ def build_trajectory(
     start_a = c2 * timing.speed0_m_s**2 + d1[first] * timing.accel0_m_s2
     zero = np.zeros(3)
     bc = ([(1, start_v), (2, start_a)], [(1, zero), (2, zero)])
-    pieces = _Pieces.from_spline(knots, make_interp_spline(knots, table, k=5, bc_type=bc, axis=0))
-    stretch = max(1.0, _power_ratio(pieces.power(), pieces.h, limits))
+    power = _power_of_spline(knots, make_interp_spline(knots, table, k=5, bc_type=bc, axis=0))
+    h = DT_TABLE_S
+    stretch = max(1.0, float(_piece_ratios(power, h, limits).max()))
     if stretch > 1.0:
-        power = pieces.power() * (stretch ** -np.arange(6.0))[None, :, None]
-        pieces = _Pieces.from_power(pieces.h * stretch, power)
+        power = power * (stretch ** -np.arange(6.0))[None, :, None]
+        h *= stretch
     goal = table[-1].copy()
     blend_s = 0.0
     if initial is not None:
-        pieces, blend_s = _blend(pieces, goal, initial, limits)
-    count = pieces.coeffs.shape[0] + 1
+        power, blend_s = _blend(power, h, goal, initial, limits)
+    pieces = _Pieces.from_power(h, power, goal)
+    count = pieces.count + 1
     s_knots = np.concatenate([timing.s_m, np.full(count, timing.s_m[-1])])[:count]
     floor_table = _floor_table(
         pieces,
@@ -1007,7 +1014,7 @@ def build_trajectory(
         terrain=terrain,
         clearance_m=clearance_m,
         time_stretch=stretch,
-        floor_times_s=np.arange(count) * pieces.h,
+        floor_times_s=np.arange(count, dtype=np.float64) * pieces.h,
         floor_table_m=floor_table,
         floor_bound_m=limits.tracking_bound_m,
     )

@@ -10,6 +10,7 @@ from scipy.sparse.csgraph import dijkstra
 from mission_service.adapters.terrain_files import BUNDLED_TERRAIN, load_terrain
 from mission_service.core.reference import (
     DS_M,
+    SMOOTH_LENGTH_M,
     Z_CURVE_SHARE,
     ReferenceLimits,
     Trajectory,
@@ -251,7 +252,10 @@ def test_zigzag_of_an_8_neighbour_path_becomes_a_gentle_curve() -> None:
     traj = build_trajectory(_zigzag_path(), FLAT, CLEARANCE_M, limits)
     _, p, v, a, _ = dense(traj, 1e-2)
     speed = np.linalg.norm(v[:, :2], axis=1)
-    middle = (speed > 1.0) & (p[:, 0] > 10.0) & (p[:, 0] < 40.0)  # away from the pinned ends
+    # away from the pinned ends: the end vertices lie 0.22 m off the zig-zag's mean line, and the
+    # curve takes about two smoothing lengths to get onto it
+    away = 2.25 * SMOOTH_LENGTH_M
+    middle = (speed > 1.0) & (p[:, 0] > 5.0 + away) & (p[:, 0] < 45.0 - away)
     kappa = np.abs(v[middle, 0] * a[middle, 1] - v[middle, 1] * a[middle, 0]) / speed[middle] ** 3
     assert kappa.max() < 0.01  # radius > 100 m: the zig-zag is a straight line there
     assert speed.max() >= 0.99 * limits.speed_m_s
