@@ -1,14 +1,15 @@
 """Run every benchmark (not the soak) in its own process, then one combined table.
 
-Each of ``bench_planner.py``, ``bench_mpc.py``, ``bench_control_step.py`` and
-``bench_service.py`` runs as ``python benchmarks/<name>.py --out DIR`` (one after the other, so
-they do not load the machine for each other), its own table passing through; then the headline
+Each of ``bench_planner.py``, ``bench_reference.py``, ``bench_mpc.py``,
+``bench_control_step.py`` and ``bench_service.py`` runs as
+``python benchmarks/<name>.py --out DIR`` (one after the other, so they do not load the machine
+for each other), its own table passing through; then the headline
 numbers of every ``DIR/<name>.json`` go into one table (metric, value, goal, met) and into
 ``DIR/summary.json`` with each run's exit code and wall time. A failed benchmark is recorded and
 the others still run; the exit code is 1 if any failed.
 
-``--quick``: fewer repeats and steps, the planner without 1024 x 1024, the service on 100 x 100
-only (two missions).
+``--quick``: fewer repeats and steps, the planner and the reference without 1024 x 1024, the
+service on 100 x 100 only (two missions).
 
 Usage: ``python benchmarks/run_all.py [--out out/bench] [--quick]``.
 """
@@ -17,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import subprocess
 import sys
 import time
@@ -27,9 +29,12 @@ from typing import Any
 from _common import format_table, write_json
 
 HERE = Path(__file__).resolve().parent
+CLEARANCE_M = 2.0
+"""``[mission] clearance_m`` of the bundled config the reference benchmark flies."""
 
 QUICK_ARGS = {
     "bench_planner": ["--sizes", "50", "256", "--repeats", "5"],
+    "bench_reference": ["--fractal-sizes", "--repeats", "7"],
     "bench_mpc": ["--steps", "500", "--cvxpy-steps", "20"],
     "bench_control_step": ["--steps", "1000", "--cvxpy-steps", "30"],
     "bench_service": ["--quick"],
@@ -45,6 +50,50 @@ def _planner_rows(d: dict[str, Any]) -> list[Row]:
         rows.append({"metric": f"replan median ms ({size})", "value": r["replan"]["median_ms"]})
         rows.append({"metric": f"plan / scipy full ({size})", "value": r["plan_over_scipy"]})
         rows.append({"metric": f"peak RSS MB ({size})", "value": r["peak_rss_mb"]})
+    return rows
+
+
+def _reference_rows(d: dict[str, Any]) -> list[Row]:
+    rows: list[Row] = []
+    for m in d["missions"]:
+        name, t = m["name"], m["times"]
+        replan = t["replan"]["median_ms"]
+        rows.append({"metric": f"{name}: bare plan median ms", "value": t["plan"]["median_ms"]})
+        row: Row = {"metric": f"{name}: replan reference build median ms", "value": replan}
+        if name.startswith("bundled"):
+            row.update(goal="<= 5 (a few)", met=replan <= 5.0)
+        rows.append(row)
+        if "replan_speedup" in m:
+            rows.append(
+                {"metric": f"{name}: baseline / replan build", "value": m["replan_speedup"]}
+            )
+        rows.append({"metric": f"{name}: window us", "value": m["window_us"]})
+        if "window_speedup" in m:
+            rows.append({"metric": f"{name}: baseline / window", "value": m["window_speedup"]})
+    goals = {2.0: (0.8, 1.5), 5.0: (0.7, 4.0)}
+    for f in d["flights"]:
+        if f["reference"] != "current":
+            continue
+        share, height = goals.get(f["speed_m_s"], (0.0, math.inf))
+        label = f"ideal {f['speed_m_s']:g} m/s"
+        ratio = f["median_speed_over_asked"]
+        above = f["mean_height_above_terrain_m"] - CLEARANCE_M
+        rows.append(
+            {
+                "metric": f"{label}: median speed / asked",
+                "value": ratio,
+                "goal": f">= {share}",
+                "met": ratio >= share,
+            }
+        )
+        rows.append(
+            {
+                "metric": f"{label}: mean height - clearance m",
+                "value": above,
+                "goal": f"<= {height}",
+                "met": above <= height,
+            }
+        )
     return rows
 
 
@@ -117,6 +166,7 @@ def _service_rows(d: dict[str, Any]) -> list[Row]:
 
 HEADLINES: dict[str, Callable[[dict[str, Any]], list[Row]]] = {
     "bench_planner": _planner_rows,
+    "bench_reference": _reference_rows,
     "bench_mpc": _mpc_rows,
     "bench_control_step": _control_rows,
     "bench_service": _service_rows,

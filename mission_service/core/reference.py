@@ -89,7 +89,9 @@ DS_M = 0.1
 DS_XY_M = 0.25
 """Spacing of the points the horizontal smoothing solves for."""
 DS_ENVELOPE_M = 0.2
-"""Node spacing of the parabolic envelopes of step 2."""
+ENVELOPE_NODES = 48
+"""Node spacing of the parabolic envelopes of step 2: at least ``DS_ENVELOPE_M``, and wide
+enough that the crest parabola reaches its full fall within ``ENVELOPE_NODES`` nodes."""
 DT_TABLE_S = 0.08
 """Knot spacing of the quintic time table."""
 SMOOTH_LENGTH_M = 4.0
@@ -99,7 +101,7 @@ ADMM_RELAX = 1.8
 ADMM_MAX_ITERATIONS = 300
 ADMM_TOLERANCE_M = 0.005
 """The ADMM projects onto the corridor shrunk by this much ..."""
-ADMM_SETTLED_M = 0.005
+ADMM_SETTLED_M = 0.01
 """... and stops once its projection moves by less than this in an iteration while its smooth
 iterate is inside the corridor itself and outside every keep-out."""
 CORRIDOR_MARGIN_M = 0.02
@@ -137,7 +139,6 @@ NEAR_SEGMENTS = 16
 BLEND_MIN_S = 0.2
 BLEND_GROWTH = 1.15
 BLEND_TRIES = 40
-BLEND_CHUNK = 6
 TINY = 1e-12
 _POWERS = np.arange(6.0)
 
@@ -241,12 +242,13 @@ def _near_path(
     """The keep-outs that come within ``reach_m`` of the polyline (no other can matter)."""
     lo = polyline.min(axis=0) - reach_m
     hi = polyline.max(axis=0) + reach_m
+    a, b = polyline[:-1], polyline[1:]
     zones = [
         z
         for z in no_fly
         if lo[0] - z.radius_m <= z.x_m <= hi[0] + z.radius_m
         and lo[1] - z.radius_m <= z.y_m <= hi[1] + z.radius_m
-        and float(polyline_distance_m(polyline, np.array([z.x_m, z.y_m]))) < z.radius_m + reach_m
+        and float(_segment_distance(a, b, np.array([[z.x_m, z.y_m]])).min()) < z.radius_m + reach_m
     ]
     near_blocks = [
         b
@@ -319,24 +321,27 @@ def _smooth_xy(
     zones, near_blocks = _near_path(polyline, radius + KEEP_OUT_MARGIN_M, no_fly, blocks)
     inner = radius - ADMM_TOLERANCE_M
     factor, coupling = _smoothing_system(q)
-    fixed = q - coupling
-    z = q.copy()
-    u = np.zeros_like(q)
+    # in offsets from q: p = q + P, z = q + Z; the ends' rows are the identity (p = q there)
+    fixed = q - coupling + ADMM_RHO * q
+    fixed[0], fixed[-1] = q[0], q[-1]
+    offset = np.zeros_like(q)
+    dual = np.zeros_like(q)
     p = q
     for _ in range(ADMM_MAX_ITERATIONS):
-        rhs = fixed + ADMM_RHO * (z - u)
-        rhs[[0, -1]] = q[[0, -1]]
+        rhs = fixed + ADMM_RHO * (offset - dual)
+        rhs[0], rhs[-1] = q[0], q[-1]
         p, _ = lapack.dpbtrs(factor, rhs)
-        v = ADMM_RELAX * p + (1.0 - ADMM_RELAX) * z + u
-        d = v - q
-        scale = np.minimum(1.0, inner / np.maximum(np.hypot(d[:, 0], d[:, 1]), TINY))
-        z_prev = z
-        z = _keep_out(q + d * scale[:, None], zones, near_blocks, KEEP_OUT_MARGIN_M)
-        u = v - z
+        v = offset + dual + ADMM_RELAX * (p - q - offset)
+        scale = np.minimum(1.0, inner / np.maximum(np.sqrt((v * v).sum(axis=1)), TINY))
+        previous = offset
+        offset = v * scale[:, None]
+        if zones or near_blocks:
+            offset = _keep_out(q + offset, zones, near_blocks, KEEP_OUT_MARGIN_M) - q
+        dual = v - offset
         # settled (the projection moves by less than the tolerance) and feasible
-        if float(np.abs(z - z_prev).max()) <= ADMM_SETTLED_M:
+        if float(np.abs(offset - previous).max()) <= ADMM_SETTLED_M:
             off = p - q
-            inside = float(np.hypot(off[:, 0], off[:, 1]).max()) <= radius
+            inside = float(np.sqrt((off * off).sum(axis=1)).max()) <= radius
             if inside and np.array_equal(_keep_out(p, zones, near_blocks, 0.0), p):
                 break
     d = p - q
@@ -388,7 +393,7 @@ def _hermite_upsample(coarse: FloatArray, nodes: FloatArray, count: int) -> Floa
 def _vertical_envelope(floor: FloatArray, ds: float, limits: ReferenceLimits) -> FloatArray:
     """Step 2: ``z = B_h ((M_h f)^lambda)_mu >= f`` with bounded ``z''`` and ``z'''``.
 
-    The two parabolic envelopes run on nodes every ``DS_ENVELOPE_M``, each node taking the max
+    The two parabolic envelopes run on coarser nodes (``ENVELOPE_NODES``), each taking the max
     of ``M_h f`` over both intervals next to it; a C1 cubic brings them back to every sample,
     and whatever that interpolation loses below ``f`` (millimetres) is added back uniformly.
     """
@@ -402,7 +407,8 @@ def _vertical_envelope(floor: FloatArray, ds: float, limits: ReferenceLimits) ->
     mu = 1.0 / k_valley
     lam = mu + 1.0 / k_crest
     g = maximum_filter1d(floor, size=2 * half + 1, mode="nearest")
-    step = max(int(DS_ENVELOPE_M / ds), 1)
+    reach = float(np.sqrt(2.0 * lam * max(rise, ds)))
+    step = max(int(max(DS_ENVELOPE_M, reach / ENVELOPE_NODES) / ds), 1)
     nodes = np.append(np.arange(0, g.size - 1, step), g.size - 1)
     coarse = maximum_filter1d(g, size=2 * step + 1, mode="nearest")[nodes]
     coarse = grey_dilation(coarse, structure=_parabola(ds * step, lam, rise), mode="nearest")
@@ -638,41 +644,58 @@ def _power_of_spline(knots: FloatArray, spline: BSpline) -> FloatArray:
     return out
 
 
-def _piece_ratios(power: FloatArray, h: float, limits: ReferenceLimits) -> FloatArray:
-    """Per piece (``power[..., 6, 3]``, length ``h``), ``max(sqrt(a / a_lim), (j / j_lim)^(1/3))``
-    over its axes, exact: on a piece the jerk is a quadratic (extreme at an end or its vertex)
-    and the acceleration a cubic (extreme at an end or a root of the jerk)."""
+def _piece_extremes(power: FloatArray, h: FloatArray | float) -> FloatArray:
+    """``(..., 3, 3)``: the largest and smallest acceleration and the largest |jerk| per axis of
+    each piece (``power[..., 6, 3]`` on ``[0, h]``), exact: on a piece the jerk is a quadratic
+    (extreme at an end or its vertex) and the acceleration a cubic (extreme at an end or a root
+    of the jerk)."""
     c2, c3, c4, c5 = (power[..., m, :] for m in (2, 3, 4, 5))
-    safe5 = np.where(np.abs(c5) > TINY, c5, TINY)
-    vertex = np.clip(-c4 / (5.0 * safe5), 0.0, h)
-    disc = np.sqrt(np.maximum((24.0 * c4) ** 2 - 4.0 * (60.0 * c5) * (6.0 * c3), 0.0))
-    roots = [np.clip((-24.0 * c4 + sign * disc) / (120.0 * safe5), 0.0, h) for sign in (-1, 1)]
-    zero, end = np.zeros_like(c3), np.full_like(c3, h)
-    xj = np.stack([zero, end, vertex])
-    xa = np.stack([zero, end, *roots])
-    jerk = np.abs(6.0 * c3 + 24.0 * c4 * xj + 60.0 * c5 * xj**2).max(axis=(0, -1))
-    acc = 2.0 * c2 + 6.0 * c3 * xa + 12.0 * c4 * xa**2 + 20.0 * c5 * xa**3
+    end = np.asarray(h, dtype=np.float64)[..., None]
+
+    def jerk_at(x: FloatArray) -> FloatArray:
+        out: FloatArray = 6.0 * c3 + (24.0 * c4 + 60.0 * c5 * x) * x
+        return out
+
+    def acc_at(x: FloatArray) -> FloatArray:
+        out: FloatArray = 2.0 * c2 + (6.0 * c3 + (12.0 * c4 + 20.0 * c5 * x) * x) * x
+        return out
+
+    inverse = 1.0 / np.where(np.abs(c5) > TINY, 120.0 * c5, TINY)
+    centre = -24.0 * c4 * inverse
+    disc = np.sqrt(np.maximum((24.0 * c4) ** 2 - 1440.0 * c5 * c3, 0.0)) * inverse
+    vertex = np.minimum(np.maximum(centre, 0.0), end)
+    root_a = np.minimum(np.maximum(centre - disc, 0.0), end)
+    root_b = np.minimum(np.maximum(centre + disc, 0.0), end)
+    acc = [2.0 * c2, acc_at(end), acc_at(root_a), acc_at(root_b)]
+    jerk = np.maximum(np.maximum(np.abs(6.0 * c3), np.abs(jerk_at(end))), np.abs(jerk_at(vertex)))
+    return np.stack([np.maximum.reduce(acc), np.minimum.reduce(acc), jerk], axis=-2)
+
+
+def _extreme_ratio(extremes: FloatArray, limits: ReferenceLimits) -> FloatArray:
+    """``max(sqrt(a / a_lim), (j / j_lim)^(1/3))`` over the axes of ``_piece_extremes``."""
     a_lo, a_hi = limits.ref_acc_z_m_s2
+    a_xy = limits.ref_acc_xy_m_s2
     ratio_a = np.maximum.reduce(
         [
-            np.abs(acc[..., :2]).max(axis=(0, -1)) / limits.ref_acc_xy_m_s2,
-            acc[..., 2].max(axis=0) / a_hi,
-            acc[..., 2].min(axis=0) / a_lo,
+            np.abs(extremes[..., 0:2, 0:2]).max(axis=(-2, -1)) / a_xy,
+            extremes[..., 0, 2] / a_hi,
+            extremes[..., 1, 2] / a_lo,
         ]
     )
-    out: FloatArray = np.maximum(
-        np.sqrt(np.maximum(ratio_a, 0.0)), np.cbrt(jerk / limits.ref_jerk_m_s3)
-    )
+    jerk = extremes[..., 2, :].max(axis=-1) / limits.ref_jerk_m_s3
+    out: FloatArray = np.maximum(np.sqrt(np.maximum(ratio_a, 0.0)), np.cbrt(jerk))
     return out
+
+
+_BINOMIAL = np.array([[comb(k, m) for k in range(6)] for m in range(6)], dtype=np.float64)
+_EXPONENT = np.clip(np.arange(6)[None, :] - np.arange(6)[:, None], 0, None)
 
 
 def _shifted(coeffs: FloatArray, t_left: FloatArray) -> FloatArray:
     """Polynomials ``sum_k c_k tau^k`` (``coeffs[..., 6, 3]``) re-expanded about each of the
-    ``t_left`` ``(n,)``: ``(..., n, 6, 3)``."""
-    out = np.zeros((*coeffs.shape[:-2], t_left.size, 6, coeffs.shape[-1]))
-    for m in range(6):
-        for k in range(m, 6):
-            out[..., m, :] += comb(k, m) * coeffs[..., None, k, :] * (t_left ** (k - m))[:, None]
+    ``t_left`` ``(n,)``: ``(..., n, 6, 3)``, ``c'_m = sum_{k >= m} C(k, m) c_k t^(k - m)``."""
+    shift = _BINOMIAL * t_left[:, None, None] ** _EXPONENT  # (n, m, k), zero below k = m
+    out: FloatArray = np.matmul(shift, coeffs[..., None, :, :])
     return out
 
 
@@ -818,40 +841,70 @@ def _initial_ratio(a0: FloatArray, limits: ReferenceLimits) -> float:
 
 def _blend(
     power: FloatArray,
+    extremes: FloatArray,
     h: float,
     goal: FloatArray,
     initial: tuple[FloatArray, FloatArray, FloatArray],
     limits: ReferenceLimits,
 ) -> tuple[FloatArray, float]:
-    """The pieces ``power`` (knot spacing ``h``) with the replan blend added, and its duration
-    ``T_b``: the shortest of
-    ``BLEND_MIN_S * BLEND_GROWTH^k`` (rounded up to the knots) whose sum with the base keeps the
-    limits, checked exactly on the folded pieces (``e`` re-expanded about each knot),
-    ``BLEND_CHUNK`` candidates at a time."""
+    """The pieces ``power`` (knot spacing ``h``, per-piece ``extremes``) with the replan blend
+    added, and its duration ``T_b``: the shortest of ``BLEND_MIN_S * BLEND_GROWTH^k`` (rounded
+    up to the knots) whose sum with the base keeps the limits, checked exactly on the folded
+    pieces (``e`` re-expanded about each knot): up from the first candidate that can keep them
+    (its correction alone exceeds them by no more than the base's largest values over the same
+    span) in growing steps, then by bisection (the longer the blend, the gentler)."""
     p0, v0, a0 = (np.asarray(x, dtype=np.float64).reshape(3) for x in initial)
     e0, ev0, ea0 = p0 - power[0, 0], v0 - power[0, 1], a0 - 2.0 * power[0, 2]
     pieces_count = power.shape[0]
     counts = np.unique(np.ceil(BLEND_MIN_S * BLEND_GROWTH ** np.arange(BLEND_TRIES) / h - 1e-9))
     counts = counts.astype(np.int64)
-    if counts[-1] > power.shape[0]:
-        rest = np.zeros((counts[-1] - power.shape[0], 6, 3))
+    if counts[-1] > pieces_count:
+        rest = np.zeros((counts[-1] - pieces_count, 6, 3))
         rest[:, 0, :] = goal
         power = np.concatenate([power, rest])
+        extremes = np.concatenate([extremes, np.zeros((counts[-1] - pieces_count, 3, 3))])
     allowed = max(1.0, _initial_ratio(a0, limits)) * (1.0 + 1e-9)
-    for lo in range(0, counts.size, BLEND_CHUNK):
-        chunk = counts[lo : lo + BLEND_CHUNK]
-        n = int(chunk[-1])
-        coeffs = _blend_coeffs(e0, ev0, ea0, chunk * h)
-        blended = power[None, :n] + _shifted(coeffs, np.arange(n, dtype=np.float64) * h)
-        ratios = _piece_ratios(blended, h, limits)
-        ratios[np.arange(n)[None, :] >= chunk[:, None]] = 0.0
-        ok = np.flatnonzero(ratios.max(axis=1) <= allowed)
-        if ok.size or lo + BLEND_CHUNK >= counts.size:
-            pick = int(ok[0]) if ok.size else chunk.size - 1
-            n_blend = int(chunk[pick])
-            power = power.copy()
-            power[:n_blend] = blended[pick, :n_blend]
+    a_xy = limits.ref_acc_xy_m_s2 * allowed**2
+    a_lo, a_hi = (a * allowed**2 for a in limits.ref_acc_z_m_s2)
+    jerk = limits.ref_jerk_m_s3 * allowed**3
+    hi = np.maximum.accumulate(extremes[:, 0], axis=0)[counts - 1]
+    lo = np.minimum.accumulate(extremes[:, 1], axis=0)[counts - 1]
+    j_base = np.maximum.accumulate(extremes[:, 2], axis=0)[counts - 1]
+    coeffs = _blend_coeffs(e0, ev0, ea0, counts * h)
+    corr = _piece_extremes(coeffs, counts * h)
+    base_xy = np.maximum(np.abs(hi[:, :2]), np.abs(lo[:, :2]))
+    possible = (
+        (np.maximum(np.abs(corr[:, 0, :2]), np.abs(corr[:, 1, :2])) <= a_xy + base_xy).all(axis=1)
+        & (corr[:, 0, 2] <= a_hi - lo[:, 2])
+        & (corr[:, 1, 2] >= a_lo - hi[:, 2])
+        & (corr[:, 2] <= jerk + j_base).all(axis=1)
+    )
+    last = counts.size - 1
+
+    def folded(k: int) -> tuple[bool, FloatArray]:
+        n = int(counts[k])
+        trial = power[:n] + _shifted(coeffs[k], np.arange(n, dtype=np.float64) * h)
+        return bool(_extreme_ratio(_piece_extremes(trial, h), limits).max() <= allowed), trial
+
+    # from the first candidate that can work: up in growing steps, then bisect the last gap
+    k = int(np.argmax(possible)) if possible.any() else last
+    low, step = k - 1, 1
+    while True:
+        ok, blended = folded(k)
+        if ok or k == last:
             break
+        low, k, step = k, min(k + step, last), 2 * step
+    high = k
+    while ok and high - low > 1:
+        mid = (low + high) // 2
+        mid_ok, trial = folded(mid)
+        if mid_ok:
+            high, blended = mid, trial
+        else:
+            low = mid
+    n_blend = int(counts[high])
+    power = power.copy()
+    power[:n_blend] = blended
     return power[: max(n_blend, pieces_count)], n_blend * h
 
 
@@ -984,14 +1037,16 @@ def build_trajectory(
     bc = ([(1, start_v), (2, start_a)], [(1, zero), (2, zero)])
     power = _power_of_spline(knots, make_interp_spline(knots, table, k=5, bc_type=bc, axis=0))
     h = DT_TABLE_S
-    stretch = max(1.0, float(_piece_ratios(power, h, limits).max()))
+    extremes = _piece_extremes(power, h)
+    stretch = max(1.0, float(_extreme_ratio(extremes, limits).max()))
     if stretch > 1.0:
         power = power * (stretch ** -np.arange(6.0))[None, :, None]
+        extremes = extremes * (stretch ** -np.array([2.0, 2.0, 3.0]))[None, :, None]
         h *= stretch
     goal = table[-1].copy()
     blend_s = 0.0
     if initial is not None:
-        power, blend_s = _blend(power, h, goal, initial, limits)
+        power, blend_s = _blend(power, extremes, h, goal, initial, limits)
     pieces = _Pieces.from_power(h, power, goal)
     count = pieces.count + 1
     s_knots = np.concatenate([timing.s_m, np.full(count, timing.s_m[-1])])[:count]
