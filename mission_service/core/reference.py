@@ -32,9 +32,11 @@ each vectorised along the path and each chosen for the cruise speed ``v``.
    with ``mu = 1 / k_v`` and ``lambda = mu + 1 / k_c`` satisfies ``g >= M_h f`` and
    ``-k_c <= g'' <= k_v``; the moving average ``z = B_h g`` of half-width
    ``h = (k_c + k_v) v^3 / (2 j_z)`` then bounds ``|z'''|`` by ``j_z / v^3`` and keeps
-   ``z >= f`` (``M_h`` is the moving max of the same half-width). The profile is as low as those
-   curvatures allow: a slow mission hugs the terrain, a fast one flies a smoother line, and
-   neither has to slow down for its profile.
+   ``z >= f`` (``M_h`` is the moving max of the same half-width). The two envelopes run on nodes
+   a few samples apart (each node the max over both intervals next to it), a C1 cubic brings
+   them back to every sample and what that loses below ``f`` (millimetres) is added back. The
+   profile is as low as those curvatures allow: a slow mission hugs the terrain, a fast one
+   flies a smoother line, and neither has to slow down for its profile.
 3. Timing law ``s(t)``. A speed limit ``v_lim(s)`` is the minimum of the cruise speed (3-D:
    ``v / |c'(s)|``), ``sqrt(a_lat / |kappa|)``, ``(j_lat / |kappa'|)^(1/3)``,
    ``sqrt(a_z / |z''|)`` and ``(j_z / |z'''|)^(1/3)`` (``a_lat``, ``j_lat`` per axis, so larger
@@ -60,9 +62,13 @@ Replanning: with ``initial = (p0, v0, a0)`` the timing law starts at the point o
 nearest ``p0`` (the path is extended backwards along its first segment when ``p0`` lies behind
 its start) at the speed of ``v0`` along it, and the reference is ``p(t) + e(t)`` where ``e`` is
 the quintic ``e(0) = p0 - p(0)``, ``e'(0) = v0 - p'(0)``, ``e''(0) = a0 - p''(0)``,
-``e = e' = e'' = 0`` at ``t = T_b``, with the shortest ``T_b`` on the knot grid that keeps the
-sum within the limits. So p, v, a are continuous at the switch and the reference lies on the new
-path after ``T_b``.
+``e = e' = e'' = 0`` at ``t = T_b``, ``T_b`` the shortest of a geometric series of knot
+multiples whose sum keeps the limits (checked exactly on the folded pieces). So p, v, a are
+continuous at the switch and the reference lies on the new path after ``T_b``.
+
+The floor of a window (eq. 3.7 for the vehicle anywhere within ``tracking_bound_m`` of the
+reference) is interpolated from a table at the knots that bounds it between them: from ``f``
+where the reference is on the curve, exact at the blend's knots.
 
 Pure: no clock, no I/O.
 """
@@ -88,6 +94,8 @@ DS_M = 0.1
 """Spacing of the geometry table (floor, vertical profile, speed limits) along the arc."""
 DS_XY_M = 0.25
 """Spacing of the points the horizontal smoothing solves for."""
+MIN_INTERVALS = 4
+"""Even the shortest path is resampled into this many intervals."""
 DS_ENVELOPE_M = 0.2
 ENVELOPE_NODES = 48
 """Node spacing of the parabolic envelopes of step 2: at least ``DS_ENVELOPE_M``, and wide
@@ -242,13 +250,14 @@ def _near_path(
     """The keep-outs that come within ``reach_m`` of the polyline (no other can matter)."""
     lo = polyline.min(axis=0) - reach_m
     hi = polyline.max(axis=0) + reach_m
-    a, b = polyline[:-1], polyline[1:]
+    starts, ends = polyline[:-1], polyline[1:]
     zones = [
         z
         for z in no_fly
         if lo[0] - z.radius_m <= z.x_m <= hi[0] + z.radius_m
         and lo[1] - z.radius_m <= z.y_m <= hi[1] + z.radius_m
-        and float(_segment_distance(a, b, np.array([[z.x_m, z.y_m]])).min()) < z.radius_m + reach_m
+        and float(_segment_distance(starts, ends, np.array([[z.x_m, z.y_m]])).min())
+        < z.radius_m + reach_m
     ]
     near_blocks = [
         b
@@ -259,10 +268,11 @@ def _near_path(
 
 
 def _resample(points: FloatArray, ds: float) -> FloatArray:
-    """Points at uniform chord-length spacing (close to ``ds``) along a polyline."""
+    """Points at uniform chord-length spacing (close to ``ds``, at least ``MIN_INTERVALS``) along
+    a polyline."""
     seg = np.hypot(*np.diff(points, axis=0).T)
     s = np.concatenate([[0.0], np.cumsum(seg)])
-    n = max(int(np.ceil(s[-1] / ds)), 1)
+    n = max(int(np.ceil(s[-1] / ds)), MIN_INTERVALS)
     s_new = np.linspace(0.0, s[-1], n + 1)
     return np.stack([np.interp(s_new, s, points[:, k]) for k in range(points.shape[1])], axis=1)
 
@@ -321,7 +331,8 @@ def _smooth_xy(
     zones, near_blocks = _near_path(polyline, radius + KEEP_OUT_MARGIN_M, no_fly, blocks)
     inner = radius - ADMM_TOLERANCE_M
     factor, coupling = _smoothing_system(q)
-    # in offsets from q: p = q + P, z = q + Z; the ends' rows are the identity (p = q there)
+    # the projection z = q + offset and the scaled dual are kept as offsets from q; the ends' rows
+    # of the system are the identity, so p = q there
     fixed = q - coupling + ADMM_RHO * q
     fixed[0], fixed[-1] = q[0], q[-1]
     offset = np.zeros_like(q)
@@ -350,7 +361,7 @@ def _smooth_xy(
     chord = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(p, axis=0).T))])
     keep = np.concatenate([[True], np.diff(chord) > 1e-9])
     curve = CubicSpline(chord[keep], p[keep], axis=0)
-    count = max(int(np.ceil(chord[-1] / DS_M)), 1)
+    count = max(int(np.ceil(chord[-1] / DS_M)), MIN_INTERVALS)
     out: FloatArray = curve(np.linspace(0.0, chord[-1], count + 1))
     return out
 
@@ -519,7 +530,8 @@ def _timing_law(
     n2 = max((n1 + 1) // 2, 1)
     v = _forward_backward(v_lim, ds, a_t, v_start)
     s = np.arange(v.size) * ds
-    dt = 2.0 * ds / np.maximum(v[1:] + v[:-1], 1e-9)
+    # (the floor is the speed reached from rest over one sample: a degenerate path stays finite)
+    dt = 2.0 * ds / np.maximum(v[1:] + v[:-1], np.sqrt(ds * A_TANGENT_MIN_M_S2))
     t = np.concatenate([[0.0], np.cumsum(dt)])
     grid = np.arange(0.0, t[-1] + DT_TABLE_S, DT_TABLE_S)
     i = np.clip(np.searchsorted(t, grid, side="right") - 1, 0, s.size - 2)
@@ -976,7 +988,8 @@ def _start_state(
     v0 = np.asarray(initial[1], dtype=np.float64).reshape(3)
     reach = int(np.searchsorted(s, SEARCH_START_M + float(np.hypot(*(xy[0] - p0[:2])))))
     head = xy[: max(reach, 1)]
-    first = min(int(np.argmin(np.hypot(head[:, 0] - p0[0], head[:, 1] - p0[1]))), s.size - 3)
+    nearest = int(np.argmin(np.hypot(head[:, 0] - p0[0], head[:, 1] - p0[1])))
+    first = max(min(nearest, s.size - 3), 0)
     tangent = d1[first]
     speed = float(v0 @ tangent) / float(tangent @ tangent)
     return first, float(np.clip(speed, 0.0, v_lim[first]))
@@ -1001,7 +1014,7 @@ def build_trajectory(
     keep = np.concatenate([[True], np.hypot(*np.diff(planned_xy, axis=0).T) > 1e-9])
     planned_xy = planned_xy[keep]
     if planned_xy.shape[0] == 1:
-        planned_xy = np.vstack([planned_xy, [*planned_xy, DS_M, 0.0]])
+        planned_xy = np.vstack([planned_xy, planned_xy[0] + np.array([DS_M, 0.0])])
     # steps 1 and 2: the geometry c(s) = (x, y, z), s the horizontal arc length
     xy = _smooth_xy(_extended_back(planned_xy, initial), limits, no_fly, blocks)
     ds = float(np.hypot(*np.diff(xy, axis=0).T).sum()) / (xy.shape[0] - 1)

@@ -413,6 +413,21 @@ def test_long_path_stays_feasible() -> None:
     assert np.all(p[:, 2] >= big.height_at(p[:, 0], p[:, 1]) + CLEARANCE_M)
 
 
+def test_a_path_of_one_waypoint_is_a_short_hop_at_rest_at_both_ends() -> None:
+    # start and goal on the same node: the planner returns one waypoint
+    limits = ReferenceLimits(speed_m_s=5.0)
+    path = PlannedPath("grid", 0.0, 0.0, 0.0, np.array([[5.0, 5.0, CLEARANCE_M]]))
+    traj = build_trajectory(path, FLAT, CLEARANCE_M, limits)
+    assert 0.0 < traj.duration_s < 5.0
+    _, p, _, a, j = dense(traj)
+    assert np.isfinite(p).all()
+    np.testing.assert_allclose(p[0, :2], [5.0, 5.0], atol=1e-9)
+    assert np.linalg.norm(traj.goal_m[:2] - [5.0, 5.0]) <= limits.corridor_m
+    assert not traj.sample(traj.t_end_s)[1].any()
+    assert np.abs(a[:, :2]).max() <= limits.authority * limits.acc_xy_max_m_s2
+    assert np.abs(j).max() <= limits.authority * limits.jerk_max_m_s3
+
+
 def test_bad_limits_are_input_errors() -> None:
     with pytest.raises(InputError, match="speed_m_s"):
         ReferenceLimits(speed_m_s=0.0)
