@@ -59,7 +59,10 @@ class RoutePlanner:
         initial: tuple[FloatArray, FloatArray, FloatArray] | None = None,
         t0_s: float = 0.0,
     ) -> Trajectory:
-        """The feasible reference along ``path``, starting from ``initial`` (p, v, a) if given."""
+        """The feasible reference along ``path``; from rest at its start, or, with ``initial``
+        (p, v, a, the state being flown at ``t0_s``), from the point of the new curve nearest p
+        at the speed of v along it (a replan keeps the speed), joined to that state by a quintic
+        blend so that p, v and a are continuous."""
         return build_trajectory(
             path,
             self.terrain,
