@@ -331,9 +331,10 @@ def _smooth_xy(
     zones, near_blocks = _near_path(polyline, radius + KEEP_OUT_MARGIN_M, no_fly, blocks)
     inner = radius - ADMM_TOLERANCE_M
     factor, coupling = _smoothing_system(q)
-    # the projection z = q + offset and the scaled dual are kept as offsets from q; the ends' rows
-    # of the system are the identity, so p = q there
-    fixed = q - coupling + ADMM_RHO * q
+    # column-major, as LAPACK takes them; the projection z = q + offset and the scaled dual are
+    # kept as offsets from q; the ends' rows of the system are the identity, so p = q there
+    q = np.asfortranarray(q)
+    fixed = np.asfortranarray(q - coupling + ADMM_RHO * q)
     fixed[0], fixed[-1] = q[0], q[-1]
     offset = np.zeros_like(q)
     dual = np.zeros_like(q)
@@ -343,7 +344,7 @@ def _smooth_xy(
         rhs[0], rhs[-1] = q[0], q[-1]
         p, _ = lapack.dpbtrs(factor, rhs)
         v = offset + dual + ADMM_RELAX * (p - q - offset)
-        scale = np.minimum(1.0, inner / np.maximum(np.sqrt((v * v).sum(axis=1)), TINY))
+        scale = np.minimum(1.0, inner / np.maximum(np.hypot(v[:, 0], v[:, 1]), TINY))
         previous = offset
         offset = v * scale[:, None]
         if zones or near_blocks:
@@ -352,7 +353,7 @@ def _smooth_xy(
         # settled (the projection moves by less than the tolerance) and feasible
         if float(np.abs(offset - previous).max()) <= ADMM_SETTLED_M:
             off = p - q
-            inside = float(np.sqrt((off * off).sum(axis=1)).max()) <= radius
+            inside = float(np.hypot(off[:, 0], off[:, 1]).max()) <= radius
             if inside and np.array_equal(_keep_out(p, zones, near_blocks, 0.0), p):
                 break
     d = p - q
