@@ -81,7 +81,7 @@ from math import comb, factorial
 
 import numpy as np
 from numpy.typing import ArrayLike
-from scipy.interpolate import BSpline, CubicSpline, make_interp_spline
+from scipy.interpolate import BSpline, make_interp_spline
 from scipy.linalg import cholesky_banded, lapack
 from scipy.ndimage import grey_dilation, grey_erosion, maximum_filter1d, uniform_filter1d
 from scipy.spatial import cKDTree
@@ -104,7 +104,7 @@ DT_TABLE_S = 0.08
 """Knot spacing of the quintic time table."""
 SMOOTH_LENGTH_M = 4.0
 """Length scale ``L`` of the horizontal smoothing (step 1)."""
-ADMM_RHO = 1.0e4
+ADMM_RHO = 3.0e4
 ADMM_RELAX = 1.8
 ADMM_MAX_ITERATIONS = 300
 ADMM_TOLERANCE_M = 0.005
@@ -361,7 +361,7 @@ def _smooth_xy(
     p = _keep_out(q + d * scale[:, None], zones, near_blocks, FINAL_KEEP_OUT_M)
     chord = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(p, axis=0).T))])
     keep = np.concatenate([[True], np.diff(chord) > 1e-9])
-    curve = CubicSpline(chord[keep], p[keep], axis=0)
+    curve = make_interp_spline(chord[keep], p[keep], k=3, axis=0)
     count = max(int(np.ceil(chord[-1] / DS_M)), MIN_INTERVALS)
     out: FloatArray = curve(np.linspace(0.0, chord[-1], count + 1))
     return out
@@ -1023,7 +1023,7 @@ def build_trajectory(
     radius = limits.tracking_bound_m + ds + FLOOR_EPS_M
     floor = terrain.max_height_within(xy[:, 0], xy[:, 1], radius) + clearance_m
     z = _vertical_envelope(floor, ds, limits) + Z_MARGIN_M
-    geometry = CubicSpline(s, np.column_stack([xy, z]), axis=0)
+    geometry = make_interp_spline(s, np.column_stack([xy, z]), k=3, axis=0)
     d1, d2, d3 = (np.asarray(geometry(s, nu), dtype=np.float64) for nu in (1, 2, 3))
     # step 3, corrected by step 4's finite differences
     v_lim = _speed_limits(d1, d2, d3, limits)
