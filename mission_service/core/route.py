@@ -40,15 +40,17 @@ class RoutePlanner:
         no_fly: Sequence[NoFlyZone] = (),
         *,
         from_vehicle: bool = False,
+        goal_to_nearest_valid: bool = False,
     ) -> PlannedPath:
-        """The minimum-cost path; ``from_vehicle`` snaps the start (never the goal) to the nearest
-        valid node."""
+        """The minimum-cost path; ``from_vehicle`` snaps the start to the nearest valid node,
+        ``goal_to_nearest_valid`` the goal (an escape from a zone over the vehicle)."""
         return self._grid.plan(
             start_xy,
             goal_xy,
             no_fly=no_fly,
             clearance_m=self.settings.clearance_m,
             start_snap="nearest_valid" if from_vehicle else "exact",
+            goal_snap="nearest_valid" if goal_to_nearest_valid else "exact",
         )
 
     def trajectory(
@@ -58,16 +60,18 @@ class RoutePlanner:
         *,
         initial: tuple[FloatArray, FloatArray, FloatArray] | None = None,
         t0_s: float = 0.0,
+        limits: ReferenceLimits | None = None,
     ) -> Trajectory:
         """The feasible reference along ``path``; from rest at its start, or, with ``initial``
         (p, v, a, the state being flown at ``t0_s``), from the point of the new curve nearest p
         at the speed of v along it (a replan keeps the speed), joined to that state by a quintic
-        blend so that p, v and a are continuous."""
+        blend so that p, v and a are continuous. ``limits`` replaces the settings' (a mission
+        flown at another speed)."""
         return build_trajectory(
             path,
             self.terrain,
             self.settings.clearance_m,
-            self.settings.limits,
+            self.settings.limits if limits is None else limits,
             no_fly=no_fly,
             blocks=self.settings.blocks,
             initial=initial,

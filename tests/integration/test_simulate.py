@@ -19,7 +19,7 @@ from scipy.interpolate import RegularGridInterpolator
 from mission_service.config import Config, load_config
 from mission_service.core.metrics import LogRow
 from mission_service.mission_setup import load_mission
-from mission_service.simulate import Model, OfflineResult, run_offline
+from mission_service.simulate import Model, OfflineResult, ScriptedThreat, run_offline
 from mission_service.types import GRAVITY_M_S2
 
 pytestmark = pytest.mark.slow
@@ -118,6 +118,31 @@ def test_ideal_model_flies_the_asked_speed_low_over_the_terrain(
     assert above.mean() <= cfg.mission.clearance_m + height_above_clearance_m, above.mean()
     assert result.summary["max_path_deviation_m"] <= 0.5
     assert result.summary["constraint_violations"] == 0
+
+
+def test_a_replan_around_a_threat_on_the_path_keeps_the_speed_being_flown() -> None:
+    cfg = _config(speed_m_s=2.0)
+    # a 3 m disk on the planned path (25, 30), reported 4 s into the track phase
+    result = run_offline(cfg, "ideal", threats=(ScriptedThreat(25.0, 30.0, 3.0, 4.0),))
+    # (the deviation is from the plan in force at each row: the summary's, not the last path's)
+    assert result.summary["max_path_deviation_m"] <= 0.5
+    assert result.summary["constraint_violations"] == 0
+    assert result.summary["reached_goal"] is True
+    rows = result.rows
+    switches = [k for k in range(1, len(rows)) if rows[k].plan_version != rows[k - 1].plan_version]
+    k = switches[-1]
+    assert rows[k].plan_version >= 1 and rows[k].t > rows[0].t + 4.0  # the replan took over
+    t = np.array([r.t for r in rows])
+    speed = np.array([math.sqrt(r.vx**2 + r.vy**2 + r.vz**2) for r in rows])
+    before = speed[(t > t[k] - 0.5) & (t <= t[k])].mean()
+    after = speed[(t > t[k]) & (t <= t[k] + 2.0)]
+    assert before >= 0.9 * 2.0  # cruising when the replan switched in
+    assert after.min() >= 0.9 * before, (before, after.min())  # and cruising on after it
+    track = speed[np.array([r.phase == "track" for r in rows])]
+    assert np.median(track) >= 0.8 * 2.0
+    clear = _flight(2.0, "ideal")
+    clear_track_s = sum(r.phase == "track" for r in clear.rows)
+    assert sum(r.phase == "track" for r in rows) <= 1.1 * clear_track_s  # the detour costs little
 
 
 def test_rigid_model_with_the_stub_physics_and_frame_conversion() -> None:

@@ -324,7 +324,7 @@ UNIT_BOUNDS = '{"bounds": {"extents": [0, 1, 0, 1, 0, 1]}, "blocks": '
         (UNIT_BOUNDS + '[{"extents": [0, 1, 0, 1, 3, 3]}]}', "zmin >= zmax"),
         (UNIT_BOUNDS + '[{"extents": [0, "1", 0, 1, 0, 1]}]}', "blocks[0]"),
         (UNIT_BOUNDS + '[{"color": [1, 0, 0]}]}', "blocks[0]"),
-        ('{"bounds": {"extents": [0, 1, 0, NaN, 0, 1]}, "blocks": []}', "finite"),
+        ('{"bounds": {"extents": [0, 1, 0, NaN, 0, 1]}, "blocks": []}', "NaN"),
         ('{"bounds": {"extents": [0, 1, 0, 1, 0, true]}, "blocks": []}', "6 numbers"),
     ],
 )
