@@ -22,7 +22,9 @@ Per mission, timed round-robin (``time_interleaved``) so that load drift hits al
 
 On the bundled mission it also flies ``simulate --model ideal`` (``run_offline``) with each
 reference (the baseline by swapping ``core.route.build_trajectory``) and reports the median 3-D
-speed over the track phase against the asked one and the mean height above the terrain.
+speed over the track phase against the asked one and the mean height above the terrain; then
+again with a 3 m threat on the path 4 s into the track (one replan): the track time and the
+speed just before the replan's switch beside its least value over the 2 s after it.
 
 Usage: ``python benchmarks/bench_reference.py [--out DIR] [--repeats N] [--fractal-sizes 1024]
 [--baseline-rev REV] [--no-flights]``.
@@ -53,7 +55,7 @@ from mission_service.core.route import RoutePlanner, RouteSettings
 from mission_service.core.terrain import Terrain
 from mission_service.core.terrain_gen import fractal_terrain
 from mission_service.mission_setup import load_mission
-from mission_service.simulate import run_offline
+from mission_service.simulate import ScriptedThreat, run_offline
 from mission_service.types import NoFlyZone, PlannedPath
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -197,24 +199,43 @@ def _reference_of(module: ModuleType) -> Iterator[None]:
         setattr(route_module, "build_trajectory", saved)  # noqa: B010
 
 
-def fly(speed_m_s: float, module: ModuleType) -> dict[str, float]:
-    """``run_offline(ideal)`` on the bundled mission with ``module``'s reference."""
+def fly(speed_m_s: float, module: ModuleType, threat: bool) -> dict[str, Any]:
+    """``run_offline(ideal)`` on the bundled mission with ``module``'s reference; with ``threat``,
+    a 3 m disk on the path at (25, 30) reported 4 s into the track phase (one replan): the speed
+    just before the replan's switch and its least value over the 2 s after it."""
     cfg = load_config(CONFIG, environ={"MISSION_MISSION__SPEED_M_S": str(speed_m_s)})
     terrain = load_mission(cfg).terrain
+    threats = (ScriptedThreat(25.0, 30.0, 3.0, 4.0),) if threat else ()
     with _reference_of(module):
-        result = run_offline(cfg, "ideal")
-    track = [r for r in result.rows if r.phase == "track"]
-    speed = np.median([math.sqrt(r.vx**2 + r.vy**2 + r.vz**2) for r in track])
+        result = run_offline(cfg, "ideal", threats=threats)
+    rows = result.rows
+    track = [r for r in rows if r.phase == "track"]
+    speeds = np.array([math.sqrt(r.vx**2 + r.vy**2 + r.vz**2) for r in rows])
     height = np.mean([r.z - float(terrain.height_at(r.x, r.y)) for r in track])
-    return {
+    out: dict[str, Any] = {
         "speed_m_s": speed_m_s,
-        "median_speed_m_s": float(speed),
-        "median_speed_over_asked": float(speed / speed_m_s),
+        "threat": threat,
+        "track_s": track[-1].t - track[0].t,
+        "median_speed_m_s": float(
+            np.median([math.sqrt(r.vx**2 + r.vy**2 + r.vz**2) for r in track])
+        ),
         "mean_height_above_terrain_m": float(height),
         "max_path_deviation_m": float(result.summary["max_path_deviation_m"]),
         "max_error_m": float(result.summary["max_error_m"]),
         "constraint_violations": int(result.summary["constraint_violations"]),
     }
+    out["median_speed_over_asked"] = out["median_speed_m_s"] / speed_m_s
+    switches = [k for k in range(1, len(rows)) if rows[k].plan_version != rows[k - 1].plan_version]
+    if threat and switches:
+        t = np.array([r.t for r in rows])
+        t_switch = rows[switches[-1]].t
+        out["speed_before_replan_m_s"] = float(
+            speeds[(t > t_switch - 0.5) & (t <= t_switch)].mean()
+        )
+        out["least_speed_after_replan_m_s"] = float(
+            speeds[(t > t_switch) & (t <= t_switch + 2.0)].min()
+        )
+    return out
 
 
 def _row(m: dict[str, Any]) -> dict[str, object]:
@@ -255,13 +276,16 @@ def main(argv: list[str] | None = None) -> int:
         cfg = load_config(CONFIG, environ={"MISSION_MISSION__SPEED_M_S": str(speed)})
         setup = load_mission(cfg)
         name = f"bundled {speed:g} m/s"
+        goal = cfg.mission.goal
+        if goal is None:
+            raise SystemExit(f"{CONFIG}: the bundled mission has no [mission] goal")
         missions.append(
             bench_mission(
                 name,
                 setup.terrain,
                 setup.route,
                 cfg.mission.start,
-                cfg.mission.goal,
+                goal,
                 baseline,
                 args.repeats,
             )
@@ -281,10 +305,10 @@ def main(argv: list[str] | None = None) -> int:
     print(format_table([_row(m) for m in missions]))
     flights: list[dict[str, Any]] = []
     if not args.no_flights:
-        for speed in (2.0, 5.0):
-            flights.append({"reference": "current", **fly(speed, reference)})
+        for speed, threat in ((2.0, False), (5.0, False), (2.0, True), (5.0, True)):
+            flights.append({"reference": "current", **fly(speed, reference, threat)})
             if baseline is not None:
-                flights.append({"reference": "baseline", **fly(speed, baseline)})
+                flights.append({"reference": "baseline", **fly(speed, baseline, threat)})
         print()
         print(format_table(flights))
     path = write_json(

@@ -74,8 +74,15 @@ def _reference_rows(d: dict[str, Any]) -> list[Row]:
     for f in d["flights"]:
         if f["reference"] != "current":
             continue
-        share, height = goals.get(f["speed_m_s"], (0.0, math.inf))
         label = f"ideal {f['speed_m_s']:g} m/s"
+        if f["threat"]:
+            if "least_speed_after_replan_m_s" in f:
+                kept = f["least_speed_after_replan_m_s"] / f["speed_before_replan_m_s"]
+                rows.append(
+                    {"metric": f"{label}: least speed after / before a replan", "value": kept}
+                )
+            continue
+        share, height = goals.get(f["speed_m_s"], (0.0, math.inf))
         ratio = f["median_speed_over_asked"]
         above = f["mean_height_above_terrain_m"] - CLEARANCE_M
         rows.append(
