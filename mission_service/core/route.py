@@ -62,8 +62,11 @@ class RoutePlanner:
         t0_s: float = 0.0,
         limits: ReferenceLimits | None = None,
     ) -> Trajectory:
-        """The feasible reference along ``path``, starting from ``initial`` (p, v, a) if given;
-        ``limits`` replaces the settings' (a mission flown at another speed)."""
+        """The feasible reference along ``path``; from rest at its start, or, with ``initial``
+        (p, v, a, the state being flown at ``t0_s``), from the point of the new curve nearest p
+        at the speed of v along it (a replan keeps the speed), joined to that state by a quintic
+        blend so that p, v and a are continuous. ``limits`` replaces the settings' (a mission
+        flown at another speed)."""
         return build_trajectory(
             path,
             self.terrain,
