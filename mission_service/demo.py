@@ -16,6 +16,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -256,16 +257,95 @@ def format_summary(summary: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+SECOND_GOAL = (40.0, 10.0)
+"""Where the demo's second mission (sent with ``command fly``) goes."""
+RETURN_AFTER_M = 12.0
+"""The demo commands ``return`` once the second mission is this far from its goal."""
+OPERATOR_TIMEOUT_S = 180.0
+
+
+class Operator:
+    """The demo's operator: once the scripted mission has landed, ``command fly`` to a second
+    goal and, on the way, ``command return``; then it stops the service (as SIGTERM would)."""
+
+    def __init__(self, service: MissionService, show: Callable[[str], None]) -> None:
+        self.service = service
+        self.show = show
+        self.error: str | None = None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="demo-operator", daemon=True)
+
+    def _wait(self, what: str, done: Callable[[], bool]) -> bool:
+        deadline = time.monotonic() + OPERATOR_TIMEOUT_S
+        while not done():
+            if self._stop.wait(0.1) or time.monotonic() > deadline:
+                self.error = self.error or f"the operator gave up waiting for {what}"
+                return False
+        return True
+
+    def _completed(self, mission_id: str) -> bool:
+        return any(
+            e["type"] == "mission_completed" and e.get("mission_id") == mission_id
+            for e in list(self.service.events)
+        )
+
+    def _command(self, body: dict[str, Any]) -> bool:
+        from mission_service.adapters.zenoh_bus import send_command
+
+        cfg = self.service.cfg
+        reply = send_command(cfg.zenoh, cfg.vehicle.id, body, environ={})
+        word = "accepted" if reply.get("accepted") else f"refused: {reply.get('reason')}"
+        self.show(f"operator: command {body['command']} -> {word}")
+        return bool(reply.get("accepted"))
+
+    def _run(self) -> None:
+        try:
+            if not self._wait("the first mission", lambda: self._completed("startup")):
+                return
+            goal = [SECOND_GOAL[0], SECOND_GOAL[1]]
+            if not self._command({"command": "fly", "goal": goal, "mission_id": "second"}):
+                return
+
+            def far_enough() -> bool:
+                last = self.service.last
+                return (
+                    last is not None
+                    and last.status.mission_id == "second"
+                    and (last.status.state == "track" and last.status.remaining_m < RETURN_AFTER_M)
+                )
+
+            if not self._wait("the second mission on its way", far_enough):
+                return
+            if self._command({"command": "return"}):
+                self._wait("the return", lambda: self._completed("second"))
+        except Exception as err:  # the demo goes on to its figures; say what went wrong
+            self.error = f"operator: {type(err).__name__}: {err}"
+        finally:
+            self.service.request_stop()
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=10.0)
+
+
 def run_demo(out_dir: Path) -> int:
     """Fly the demo; returns the service's exit code."""
     cfg = demo_config(free_port(), free_port(socket.SOCK_STREAM))
     setup = load_mission(cfg)
-    service = MissionService(setup, out_dir)
+
+    def mission_dir(mission_id: str) -> Path:
+        return out_dir if mission_id == "startup" else out_dir / mission_id
+
+    service = MissionService(setup, out_dir, stay=True, mission_dir=mission_dir, environ={})
     progress = Progress(service)
     service.progress = progress.event
     show = progress.event
     stub = start_stub(cfg)
     script: ThreatScript | None = None
+    operator = Operator(service, show)
     try:
         install_signal_handlers(service)
 
@@ -281,13 +361,17 @@ def run_demo(out_dir: Path) -> int:
         starter = threading.Thread(target=start_script_when_bus_up, daemon=True)
         starter.start()
         progress.start()
+        operator.start()
         code = service.run()
         starter.join(timeout=5.0)
     finally:
+        operator.stop()
         progress.stop()
         if script is not None:
             script.close()
         stop_process(stub)
+    if operator.error is not None:
+        show(operator.error)
     summary = json.loads((out_dir / "summary.json").read_text())
     if summary.get("rows", 0) == 0:
         show("the mission never flew: no flight log, no figures")
@@ -300,6 +384,13 @@ def run_demo(out_dir: Path) -> int:
     except ImportError as err:
         show(f"no figures ({err}); install the 'plot' extra")
     print(format_summary(summary))
-    if not math.isfinite(summary.get("max_error_m") or math.nan):
+    second = out_dir / "second" / "summary.json"
+    if second.is_file():
+        s2 = json.loads(second.read_text())
+        print(
+            f"second mission (command fly, then return): reached its goal {s2['reached_goal']}, "
+            f"max error {s2['max_error_m']:.3f} m -> {second.parent}"
+        )
+    if not math.isfinite(summary.get("max_error_m") or math.nan) or operator.error:
         return max(code, 1)
     return code

@@ -531,7 +531,10 @@ class MissionService:
                 "its autopilot keeps it (mode left as it is)"
             )
         self._event_dict("taking_over_airborne")
-        self._submit(TakeOver())
+        # with a configured goal the take-over and its flight are one mission (one log)
+        self._submit(
+            TakeOver(STARTUP_MISSION_ID if self.cfg.mission.goal is not None else "takeover")
+        )
 
     # -- operator commands ----------------------------------------------------------------------
     def _new_mission_id(self) -> str:

@@ -104,11 +104,13 @@ class Flight:
         )
 
     def threat_cli(self, *args: str) -> None:
-        cmd = [sys.executable, "-m", "mission_service", "threat", *args]
-        done = subprocess.run(
-            [*cmd, "--config", str(self.config_file)], capture_output=True, timeout=30
-        )
-        assert done.returncode == 0, done.stderr.decode()
+        done = self.cli("threat", *args)
+        assert done.returncode == 0, done.stderr
+
+    def cli(self, *args: str) -> subprocess.CompletedProcess[str]:
+        """``mission-service ARGS --config <a config that reaches this service's bus>``."""
+        cmd = [sys.executable, "-m", "mission_service", *args, "--config", str(self.config_file)]
+        return subprocess.run(cmd, capture_output=True, text=True, timeout=30)
 
 
 def write_threat_cli_config(path: Path, cfg: Config) -> None:
@@ -130,6 +132,8 @@ def flight(
     controller_factory: Callable[[MissionSetup], FlightController] | None = None,
     worker_factory: Callable[..., PlannerWorker] = PlannerWorker,
     before_service: Callable[[Config, UdpRelay | None], None] | None = None,
+    stay: bool = False,
+    environ: dict[str, str] | None = None,
 ) -> Iterator[Flight]:
     """A flight of the demo mission (see the module docstring); with ``relay_seed`` through a
     relay seeded so (``Flight.relay``: no faults until the test asks for them)."""
@@ -139,7 +143,12 @@ def flight(
     )
     setup = load_mission(cfg)
     service = MissionService(
-        setup, tmp_path, controller_factory=controller_factory, worker_factory=worker_factory
+        setup,
+        tmp_path,
+        stay=stay,
+        controller_factory=controller_factory,
+        worker_factory=worker_factory,
+        environ=environ if environ is not None else {},
     )
     config_file = tmp_path / "threat-cli.toml"
     write_threat_cli_config(config_file, cfg)

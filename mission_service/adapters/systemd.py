@@ -24,6 +24,7 @@ class Notifier:
         self._sock: socket.socket | None = None
         if path:
             self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+            self._sock.setblocking(False)  # a slow or absent reader never blocks the service
         usec = environ.get("WATCHDOG_USEC", "")
         interval = int(usec) / 2e6 if usec.isdigit() and int(usec) > 0 else math.nan
         self.watchdog_interval_s: float | None = None if math.isnan(interval) else interval

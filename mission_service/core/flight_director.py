@@ -113,6 +113,8 @@ ON_GROUND_SPEED_M_S = 0.3
 this slow is on the ground (a new mission may take off); else it is in the air."""
 NO_CLEARANCE_M = -1.0e4
 """The clearance of a stop during a landing (below clearance already: no floor)."""
+CLIMB_BACK_TOLERANCE_M = 0.3
+"""A vehicle taken over this far below the MPC's floor first climbs back to it."""
 ESCAPE_MARGIN_M = 1.0
 """An escape aims this far outside the zone that covers the vehicle (then snaps to a free node)."""
 LEAD_WINDOW = 8
@@ -185,6 +187,8 @@ class DirectorParams:
     late_ticks: int = 2
     influence_m: float = 2.0
     """A removed zone concerns the path when the path passes within its radius plus this."""
+    takeover_hold_s: float = 3.0
+    """After a take-over, how long the vehicle holds where it is before anything else."""
     flavour: str = "px4"
     """Only named in events."""
 
@@ -295,6 +299,11 @@ class FlightDirector:
         """Engaging a vehicle already in the air (:class:`TakeOver`): hold it, no take-off."""
         self._deferred: Fly | None = None
         """A fly received while taking an airborne vehicle over, handled once it is done."""
+        self._settle_until_s: float | None = None
+        self._climbing = False
+        """After a take-over: hold in place until then, then climb back to the floor if below it,
+        then fly the deferred mission (a replan from below the MPC's floor would be kicked up by
+        the floor's slack)."""
         self._pause_reason = ""
         self._paused_from = Phase.TRACK
         self._recent_work_s: deque[float] = deque(maxlen=LEAD_WINDOW)
@@ -386,6 +395,8 @@ class FlightDirector:
         if stage in (Stage.IDLE, Stage.PASSIVE, Stage.STOPPED):
             self._airborne = False
             self._deferred = None
+            self._settle_until_s = None
+            self._climbing = False
         self._stage = stage
         self._stage_since_s = t
         self._asked = None
@@ -569,8 +580,14 @@ class FlightDirector:
         return None
 
     def _on_fly(self, cmd: Fly, t: float, out: _Outputs) -> None:
-        if self._stage is Stage.ENGAGING and self._airborne and self._deferred is None:
-            self._deferred = cmd  # flown from the hover once control is taken
+        taking_over = (self._stage is Stage.ENGAGING and self._airborne) or (
+            self._settle_until_s is not None
+        )
+        if taking_over and self._deferred is None:
+            self._deferred = cmd  # flown from the hover once control is taken and settled
+            return
+        if taking_over:
+            self._reply(out, cmd.command_id, False, "taking over: wait", None)
             return
         refusal = self._refusal() or self._goal_problem(cmd.goal_xy)
         if refusal is None and self._stage in (Stage.ENGAGING, Stage.LANDED):
@@ -683,6 +700,7 @@ class FlightDirector:
         self._streaming = True
         self._controller.reset()
         self._emit(out, "taking_over", t)
+        self._emit(out, "mission_accepted", t, goal=list(here))
 
     def _on_stop(self, t: float, out: _Outputs) -> None:
         self._emit(out, "stop_requested", t)
@@ -761,6 +779,8 @@ class FlightDirector:
         self._check_deadlines(t, out)
         ap = tick.autopilot
         prm = self.params
+        if self._stage is Stage.FLYING and self._settle_until_s is not None:
+            self._settle(t, out)
         if self._stage is Stage.ENGAGING:
             self._sequence_engaging(t, ap, out)
         elif self._stage is Stage.LINK_DOWN:
@@ -778,6 +798,31 @@ class FlightDirector:
             self._sequence_landed(t, ap, out)
         elif self._stage is Stage.STOPPING and self._asked is None:
             self._ask(RequestKind.HOLD_MODE, out)
+
+    def _settle(self, t: float, out: _Outputs) -> None:
+        """After a take-over: the hold in place, then a gentle climb to the floor (if the
+        autopilot let the vehicle down below it), then the deferred mission."""
+        assert self._settle_until_s is not None
+        if t < self._settle_until_s or self._reference is None:
+            return
+        if t < self._reference.t_end_s:
+            return  # the climb goes on
+        if self._good is not None and self._climbing is False:
+            p, v = self._good
+            floor = float(
+                self.terrain.max_height_within(p[0], p[1], self.params.limits.tracking_bound_m)
+            )
+            if float(p[2]) < floor + self.params.clearance_m - CLIMB_BACK_TOLERANCE_M:
+                self._climbing = True
+                self._reference = rebase_stop(t, p, v, self.terrain, self._maneuver)
+                self._emit(out, "climbing_to_clearance", t)
+                return
+        self._settle_until_s = None
+        self._climbing = False
+        self._pause_reason = "operator"
+        deferred, self._deferred = self._deferred, None
+        if deferred is not None:
+            self._on_fly(deferred, t, out)
 
     def _sequence_engaging(self, t: float, ap: AutopilotStatus | None, out: _Outputs) -> None:
         prm = self.params
@@ -1388,12 +1433,18 @@ class FlightDirector:
         self._handover = False
         self._emit(out, "engaged", t, mode=self.params.flavour, already_armed=already_armed)
         if self._airborne:  # hold where it is; a fly replans from here
+            # Until now the autopilot flew its own mode and ignored the stream: forget what the
+            # controller learnt meanwhile (its disturbance estimate would be the autopilot's
+            # doing) and stop from the state measured now.
             self._airborne = False
+            if self._good is not None:
+                p, v = self._good
+                self._controller.reset()
+                no_floor = replace(self._maneuver, clearance_m=NO_CLEARANCE_M)
+                self._reference = brake_reference(t, p, v, np.zeros(3), self.terrain, no_floor)
             self._phase = MissionState(Phase.PAUSE, t)
+            self._settle_until_s = t + self.params.takeover_hold_s
             self._emit(out, "took_over", t)
-            deferred, self._deferred = self._deferred, None
-            if deferred is not None:
-                self._on_fly(deferred, t, out)
             return
         assert self._good is not None and self._route is not None
         self._controller.reset()
@@ -1472,7 +1523,10 @@ class FlightDirector:
             return self._braking_setpoint(v), None, True
         if cmd.mpc.fallback:
             self._count(fallbacks=1)
-        record = self._record(t, p, v, cmd, tick)
+        # Rows are what was flown: not while the autopilot still flies its own mode (engaging
+        # an airborne vehicle, or resuming after a link loss, before the mode is accepted).
+        in_control = self._stage in (Stage.FLYING, Stage.STOPPING)
+        record = self._record(t, p, v, cmd, tick) if in_control else None
         if self._stage is Stage.FLYING:
             self._advance(t, p, v, tick, out)
         return cmd.setpoint, record, bool(cmd.mpc.fallback)
