@@ -1,32 +1,38 @@
-"""MPC step benchmark: our tracker (both QP layouts) vs bare OSQP solve time vs cvxpy.
+"""MPC step benchmark: ``MpcTracker.step`` (both QP layouts, with and without the closed form)
+vs bare OSQP on the same QPs vs parametric cvxpy.
 
 A closed loop on the ideal model (exact integration of the triple integrator at the control
-period, 0.02 s, dt 0.1 s, Np 5) tracks a 10 m circle at 2 m/s with z = 5 + sin(0.5 t). Per step:
+period, 0.02 s, dt 0.1 s, Np 5) tracks a 10 m circle at 2 m/s with z = 5 + sin(0.5 t). Per
+variant (``per_axis``, ``block``, and each with ``exact_unconstrained``) and step:
 
-* ``step_us``: wall time of ``MpcTracker.step`` (building q, l, u for the three axes, the OSQP
-  updates and solves, the rollout of the prediction), ``time.perf_counter``. The setpoint
-  conversion is not timed yet: add it inside :func:`control_step`, the timed unit;
-* ``osqp_us``: the sum over axes of OSQP's own ``info.run_time`` (the bare solve);
-* ``cvxpy_us``: the same per-axis QPs (condensed states written as cvxpy expressions, the same
-  cost, slacks and bounds) built with ``Variable``/``Minimize``/``Problem`` and solved with
-  ``solve(solver=OSQP)`` at every step, as a CVX user would, on ``--cvxpy-steps`` states
-  sampled from the loop. Its jerks are compared with ours (``cvxpy_max_jerk_diff``).
+* ``step_us``: wall time of ``MpcTracker.step`` (``time.perf_counter``); ``osqp_run_us`` OSQP's
+  own ``run_time`` inside it (0 on a closed-form step);
+* ``osqp_us``: the same steps' QPs (``MpcTracker.qp_data``) solved by fresh ``osqp.OSQP``
+  objects set up as the tracker's and called through OSQP's public API, ``update(q, l, u)`` +
+  ``solve()``, warm-started along the loop (wall time; :func:`bare_osqp`);
+* ``cvxpy_us``: :class:`CvxpyMpc` (one ``Problem`` with ``Parameter``s, DPP, OSQP,
+  ``warm_start=True``, the tracker's tolerances) on ``--cvxpy-steps`` consecutive steps of the
+  ``per_axis`` loop (all by default), in order; its jerks are compared with the tracker's.
 
-Goals: ``step_us`` p99 <= 3x ``osqp_us`` p99, and >= 30x faster than cvxpy (median ratio).
+Goals: ``step_us`` p99 <= 3 x ``osqp_us`` p99, and >= 30 x faster than cvxpy (median ratio).
 
-Usage: ``python benchmarks/bench_mpc.py [--out DIR] [--steps 2000] [--cvxpy-steps 100]``.
+Usage: ``python benchmarks/bench_mpc.py [--out DIR] [--steps 2000] [--cvxpy-steps N]``.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import importlib
 import sys
 import time
+import warnings
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import osqp
+import scipy.sparse as sp
 from _common import format_table, stats_ms, write_json
 
 from mission_service.core.mpc import (
@@ -37,6 +43,8 @@ from mission_service.core.mpc import (
     model_matrices,
 )
 from mission_service.types import FloatArray, ReferenceWindow
+
+Steps = list[tuple[MpcInput, ReferenceWindow]]
 
 
 def circle(t: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
@@ -50,14 +58,9 @@ def circle(t: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
     return p, v, a
 
 
-def control_step(tracker: MpcTracker, state: MpcInput, window: ReferenceWindow) -> MpcOutput:
-    """The timed unit of one control period (the setpoint conversion belongs here too)."""
-    return tracker.step(state, window)
-
-
 def closed_loop(
     params: MpcParams, steps: int
-) -> tuple[list[float], list[float], list[tuple[MpcInput, ReferenceWindow]], list[MpcOutput]]:
+) -> tuple[list[float], list[float], Steps, list[MpcOutput]]:
     """Run the loop; step wall times (us), OSQP run times (us), the inputs and the outputs."""
     tracker = MpcTracker(params)
     tc, n = params.period_s, params.horizon
@@ -72,7 +75,7 @@ def closed_loop(
         window = ReferenceWindow(t, params.dt_s, rp, rv, ra, floor)
         state = MpcInput(x[0].copy(), x[1].copy(), x[2].copy())
         t0 = time.perf_counter()
-        out = control_step(tracker, state, window)
+        out = tracker.step(state, window)
         step_us.append((time.perf_counter() - t0) * 1e6)
         osqp_us.append(out.solve_us)
         inputs.append((state, window))
@@ -81,114 +84,216 @@ def closed_loop(
     return step_us, osqp_us, inputs, outputs
 
 
-def cvxpy_step(params: MpcParams, state: MpcInput, window: ReferenceWindow) -> FloatArray:
-    """The tracking QP of every axis written in cvxpy and solved with OSQP; the first jerks."""
-    import scipy.linalg
+def bare_osqp(params: MpcParams, inputs: Steps) -> tuple[list[float], list[float]]:
+    """The QPs of ``inputs`` (``MpcTracker.qp_data``) solved in order by fresh ``osqp.OSQP``
+    objects with the tracker's matrices, settings and setup vectors (OSQP's scaling depends on
+    the setup's ``q``), through the public API: wall time (us) of ``update(q=, l=, u=)`` +
+    ``solve()`` over a step's problems, and OSQP's ``run_time`` (us) of those solves."""
+    qps = [MpcTracker(params).qp_data(state, window) for state, window in inputs]
+    solvers = []
+    for qp in qps[0]:
+        solver = osqp.OSQP()
+        n_var, n_con = qp.q.shape[0], qp.lower.shape[0]
+        solver.setup(
+            sp.triu(sp.csc_matrix(qp.P), format="csc"),
+            np.zeros(n_var),
+            sp.csc_matrix(qp.A),
+            np.full(n_con, -np.inf),
+            np.full(n_con, np.inf),
+            verbose=False,
+            eps_abs=params.eps_abs,
+            eps_rel=params.eps_rel,
+            max_iter=params.max_iter,
+            check_termination=params.check_termination,
+            polishing=params.polish,
+            rho=params.rho,
+            warm_starting=True,
+        )
+        solvers.append(solver)
+    wall, run = [], []
+    for step_qps in qps:
+        run_s = 0.0
+        tic = time.perf_counter()
+        for solver, qp in zip(solvers, step_qps, strict=True):
+            solver.update(q=qp.q, l=qp.lower, u=qp.upper)
+            run_s += solver.solve(raise_error=False).info.run_time
+        wall.append((time.perf_counter() - tic) * 1e6)
+        run.append(run_s * 1e6)
+    return wall, run
 
-    cp: Any = importlib.import_module("cvxpy")
 
-    a_mat, b_vec = model_matrices(params.dt_s)
-    n = params.horizon
-    q = np.diag([params.w_pos, params.w_vel, params.w_acc])
-    p_f = scipy.linalg.solve_discrete_are(a_mat, b_vec[:, None], q, np.array([[params.gamma]]))
-    lo, hi = params.acc_lower_m_s2, params.acc_upper_m_s2
-    first = np.empty(3)
-    x0s = np.stack([state.position_m, state.velocity_m_s, state.acceleration_m_s2])
-    refs = np.stack([window.position_m, window.velocity_m_s, window.acceleration_m_s2], 1)
-    for ax in range(3):
-        j = cp.Variable(n)
-        s_a = cp.Variable(n, nonneg=True)
-        x = [x0s[:, ax]]
+def consecutive(n_total: int, n_pick: int | None) -> range:
+    """``n_pick`` consecutive indices centred in ``range(n_total)`` (all when None)."""
+    if n_pick is None or n_pick >= n_total:
+        return range(n_total)
+    start = (n_total - n_pick) // 2
+    return range(start, start + max(1, n_pick))
+
+
+def cvxpy_run(
+    params: MpcParams, inputs: Steps, jerks: list[FloatArray], picks: range
+) -> tuple[list[float], list[float]]:
+    """:class:`CvxpyMpc` wall times (us) and ``|jerk - ours|`` (m/s^3) on ``picks``, in order."""
+    model = CvxpyMpc(params)
+    times, diffs = [], []
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # "solution may be inaccurate": counted in the diffs
+        for i in picks:
+            state, window = inputs[i]
+            tic = time.perf_counter()
+            jerk = model.solve(state, window)
+            times.append((time.perf_counter() - tic) * 1e6)
+            diffs.append(float(np.max(np.abs(jerk - jerks[i]))))
+    return times, diffs
+
+
+class CvxpyMpc:
+    """The tracking QP of the three axes as a cvxpy user writes it today: one ``Problem`` with
+    ``Parameter``s for the state, the reference, the floor and the disturbance estimate (DPP:
+    canonicalised once, each solve only maps the parameters to the solver's data), solved by OSQP
+    with ``warm_start=True`` and the tracker's tolerances. Model, cost, slacks and bounds are
+    those of :mod:`mission_service.core.mpc` (states as expressions of the jerks, eq. 2.8)."""
+
+    def __init__(self, params: MpcParams) -> None:
+        import scipy.linalg
+
+        if params.cost != "tracking":
+            raise ValueError("CvxpyMpc writes the tracking cost only")
+        cp: Any = importlib.import_module("cvxpy")
+        self._cp, self.params = cp, params
+        a_mat, b_vec = model_matrices(params.dt_s)
+        n = params.horizon
+        w = np.diag([params.w_pos, params.w_vel, params.w_acc])
+        p_f = scipy.linalg.solve_discrete_are(a_mat, b_vec[:, None], w, np.array([[params.gamma]]))
+        self.x0 = cp.Parameter((3, 3))  # rows p, v, physical a; columns x, y, z
+        self.ref = [cp.Parameter((n + 1, 3)) for _ in range(3)]  # position, velocity, acc
+        self.floor = cp.Parameter(n)  # rows 1..N
+        self.d = cp.Parameter(3)
+        self.jerk = cp.Variable((n, 3))
+        s_a = cp.Variable((n, 3), nonneg=True)
+        s_f = cp.Variable(n, nonneg=True)
+        jref = (self.ref[2][1:] - self.ref[2][:-1]) / params.dt_s
+        cost = params.gamma * cp.sum_squares(self.jerk - jref)
+        cost += params.acc_slack_weight * cp.sum(s_a) + params.floor_slack_weight * cp.sum(s_f)
+        cost += params.slack_quadratic_weight * (cp.sum_squares(s_a) + cp.sum_squares(s_f))
+        cons = [cp.abs(self.jerk) <= params.jerk_max_m_s3]
+        lo, hi = params.acc_lower_m_s2, params.acc_upper_m_s2
+        x = self.x0
         for k in range(n):
-            x.append(a_mat @ x[-1] + b_vec * j[k])
-        jref = np.diff(refs[:, 2, ax]) / params.dt_s
-        cost = params.gamma * cp.sum_squares(j - jref)
-        for k in range(1, n + 1):
-            w = p_f if k == n else q
-            cost += cp.quad_form(x[k] - refs[k, :, ax], w)
-        cost += params.acc_slack_weight * cp.sum(s_a)
-        cost += params.slack_quadratic_weight * cp.sum_squares(s_a)
-        cons = [cp.abs(j) <= params.jerk_max_m_s3]
-        for k in range(1, n + 1):
-            cons += [x[k][2] <= hi[ax] + s_a[k - 1], x[k][2] >= lo[ax] - s_a[k - 1]]
-        if ax == 2:
-            s_f = cp.Variable(n, nonneg=True)
-            cost += params.floor_slack_weight * cp.sum(s_f)
-            cost += params.slack_quadratic_weight * cp.sum_squares(s_f)
-            cons += [x[k][0] + s_f[k - 1] >= window.floor_z_m[k] for k in range(1, n + 1)]
-        prob = cp.Problem(cp.Minimize(cost), cons)
-        prob.solve(solver=cp.OSQP, eps_abs=params.eps_abs, eps_rel=params.eps_rel)
-        first[ax] = float(j.value[0])
-    return first
+            x = a_mat @ x + b_vec[:, None] @ self.jerk[k : k + 1, :]
+            r = cp.vstack([self.ref[q][k + 1] for q in range(3)])
+            chol = np.linalg.cholesky(p_f if k == n - 1 else w)  # W = L L^T
+            cost += cp.sum_squares(chol.T @ (x - r))
+            cons += [
+                x[2, :] <= hi + self.d + s_a[k],
+                x[2, :] >= lo + self.d - s_a[k],
+                x[0, 2] + s_f[k] >= self.floor[k],
+            ]
+        self.problem = cp.Problem(cp.Minimize(cost), cons)
+        if not self.problem.is_dpp():
+            raise RuntimeError("the cvxpy baseline must be DPP")
+
+    def solve(self, state: MpcInput, window: ReferenceWindow) -> FloatArray:
+        """Set the parameters, solve warm-started; the first jerk of each axis (3,)."""
+        d = np.asarray(state.disturbance_m_s2, dtype=np.float64)
+        self.x0.value = np.stack(
+            [state.position_m, state.velocity_m_s, state.acceleration_m_s2 + d]
+        )
+        for param, values in zip(
+            self.ref,
+            (window.position_m, window.velocity_m_s, window.acceleration_m_s2),
+            strict=True,
+        ):
+            param.value = values
+        self.floor.value = window.floor_z_m[1:]
+        self.d.value = d
+        p = self.params
+        self.problem.solve(
+            solver=self._cp.OSQP,
+            warm_start=True,
+            eps_abs=p.eps_abs,
+            eps_rel=p.eps_rel,
+            max_iter=p.max_iter,
+            polishing=p.polish,
+        )
+        return np.asarray(self.jerk.value[0], dtype=np.float64)
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run the benchmark, print the table, write ``DIR/bench_mpc.json``."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=None)
     parser.add_argument("--steps", type=int, default=2000)
-    parser.add_argument("--cvxpy-steps", type=int, default=100)
+    parser.add_argument("--cvxpy-steps", type=int, default=None)
     args = parser.parse_args(argv)
 
+    base = MpcParams(control_period_s=0.02)
+    variants = {
+        "per_axis": base,
+        "block": dataclasses.replace(base, layout="block"),
+        "per_axis+closed_form": dataclasses.replace(base, exact_unconstrained=True),
+        "block+closed_form": dataclasses.replace(base, layout="block", exact_unconstrained=True),
+    }
     rows: list[dict[str, Any]] = []
     payload: dict[str, Any] = {"steps": args.steps, "layouts": {}}
-    loop_inputs: list[tuple[MpcInput, ReferenceWindow]] = []
-    loop_outputs: list[MpcOutput] = []
-    default = MpcParams(control_period_s=0.02)
-    for layout in ("per_axis", "block"):
-        params = MpcParams(control_period_s=0.02, layout=layout)
-        step_us, osqp_us, inputs, outputs = closed_loop(params, args.steps)
-        if layout == default.layout:
-            loop_inputs, loop_outputs = inputs, outputs
-        st, so = stats_ms(step_us), stats_ms(osqp_us)  # samples are us: fields read as us
+    loops = {}
+    for name, params in variants.items():
+        step_us, run_us, inputs, outputs = closed_loop(params, args.steps)
+        loops[name] = (inputs, outputs)
+        bare_us, _ = bare_osqp(params, inputs)
+        st, so, sr = stats_ms(step_us), stats_ms(bare_us), stats_ms(run_us)  # us: fields read as us
         iters = np.array([o.iterations for o in outputs])
         entry = {
             "step_us": st.as_dict(),
             "osqp_us": so.as_dict(),
+            "osqp_run_us": sr.as_dict(),
             "iterations_median": float(np.median(iters)),
             "iterations_p99": float(np.percentile(iters, 99)),
+            "osqp_skipped_fraction": float(np.mean(iters == 0)),
             "fallbacks": int(sum(o.fallback for o in outputs)),
             "p99_ratio_step_over_osqp": st.p99_ms / so.p99_ms,
         }
-        payload["layouts"][layout] = entry
+        payload["layouts"][name] = entry
         rows.append(
             {
-                "layout": layout,
+                "variant": name,
                 "step_med_us": st.median_ms,
                 "step_p99_us": st.p99_ms,
                 "osqp_med_us": so.median_ms,
                 "osqp_p99_us": so.p99_ms,
                 "p99_ratio": entry["p99_ratio_step_over_osqp"],
                 "iter_med": entry["iterations_median"],
+                "skipped": entry["osqp_skipped_fraction"],
                 "fallbacks": entry["fallbacks"],
             }
         )
 
-    picks = np.linspace(0, len(loop_inputs) - 1, args.cvxpy_steps).astype(int)
-    cvx_us, diffs = [], []
-    for i in picks:
-        state, window = loop_inputs[i]
-        t0 = time.perf_counter()
-        jerk = cvxpy_step(default, state, window)
-        cvx_us.append((time.perf_counter() - t0) * 1e6)
-        diffs.append(float(np.max(np.abs(jerk - loop_outputs[i].jerk_m_s3))))
+    inputs, outputs = loops["per_axis"]
+    picks = consecutive(len(inputs), args.cvxpy_steps)
+    cvx_us, diffs = cvxpy_run(base, inputs, [o.jerk_m_s3 for o in outputs], picks)
     sc = stats_ms(cvx_us)
-    ours = payload["layouts"][default.layout]["step_us"]
     payload["cvxpy_us"] = sc.as_dict()
-    payload["cvxpy_max_jerk_diff_m_s3"] = max(diffs)
-    payload["speedup_vs_cvxpy_median"] = sc.median_ms / ours["median_ms"]
+    payload["cvxpy_jerk_diff_m_s3"] = {
+        "median": float(np.median(diffs)),
+        "p99": float(np.percentile(diffs, 99)),
+        "max": float(np.max(diffs)),
+    }
+    payload["speedup_vs_cvxpy_median"] = (
+        sc.median_ms / payload["layouts"]["per_axis"]["step_us"]["median_ms"]
+    )
+    payload["speedup_vs_cvxpy_median_by_variant"] = {
+        name: sc.median_ms / e["step_us"]["median_ms"] for name, e in payload["layouts"].items()
+    }
     rows.append(
-        {
-            "layout": "cvxpy",
-            "step_med_us": sc.median_ms,
-            "step_p99_us": sc.p99_ms,
-            "p99_ratio": "",
-            "fallbacks": "",
-        }
+        {"variant": "cvxpy DPP, warm", "step_med_us": sc.median_ms, "step_p99_us": sc.p99_ms}
     )
     print(format_table(rows))
     print(
-        f"speed-up vs cvxpy (median): {payload['speedup_vs_cvxpy_median']:.0f}x; "
-        f"max |jerk - cvxpy jerk| = {payload['cvxpy_max_jerk_diff_m_s3']:.2e} m/s^3"
+        "cvxpy median / step median: "
+        + ", ".join(
+            f"{k} {v:.0f}x" for k, v in payload["speedup_vs_cvxpy_median_by_variant"].items()
+        )
+        + f"; |jerk - cvxpy jerk| p99 {payload['cvxpy_jerk_diff_m_s3']['p99']:.1e} m/s^3"
     )
     if args.out is not None:
         print(f"wrote {write_json(args.out, 'bench_mpc', payload)}")

@@ -63,6 +63,26 @@ class MissionSetup:
         )
 
 
+def mpc_params(cfg: Config) -> MpcParams:
+    """The tracker's parameters from the ``[mpc]`` section (control period ``1 / rate_hz``,
+    ``f_max = cfg.f_max_m_s2``), with the closed-form solution taken whenever it is exact
+    (``exact_unconstrained``: OSQP runs only on the steps where a bound binds); the other
+    fields keep the defaults of :class:`MpcParams`."""
+    m = cfg.mpc
+    return MpcParams(
+        dt_s=m.dt,
+        horizon=m.horizon,
+        gamma=m.gamma,
+        jerk_max_m_s3=m.jerk_max,
+        acc_max_m_s2=m.acc_max,
+        f_min_m_s2=m.f_min,
+        f_max_m_s2=cfg.f_max_m_s2,
+        cost=m.cost,
+        control_period_s=1.0 / m.rate_hz,
+        exact_unconstrained=True,
+    )
+
+
 def load_mission(cfg: Config) -> MissionSetup:
     """Load the terrain and obstacles a config names and check its points lie on the terrain."""
     terrain_path = cfg.mission.terrain if cfg.mission.terrain is not None else BUNDLED_TERRAIN
@@ -76,7 +96,7 @@ def load_mission(cfg: Config) -> MissionSetup:
                 f"mission.{name}: ({x}, {y}) is outside the terrain "
                 f"[{xmin}, {xmax}] x [{ymin}, {ymax}]"
             )
-    mpc = MpcParams.from_config(cfg)
+    mpc = mpc_params(cfg)
     flatness = FlatnessParams(
         hover_thrust=cfg.vehicle.hover_thrust,
         f_min_m_s2=cfg.mpc.f_min,

@@ -71,28 +71,34 @@ class DisturbanceObserver:
     def update(
         self, velocity_m_s: FloatArray, commanded_acc_m_s2: FloatArray, dt_s: float
     ) -> DisturbanceEstimate:
-        """One predict-correct step.
+        """One predict-correct step (per axis, on Python floats: a few microseconds).
 
         ``velocity_m_s`` is the velocity measured now, ``commanded_acc_m_s2`` the acceleration
         commanded over the last ``dt_s``. The first call (or a non-finite input, or dt <= 0)
         initialises ``v = y``, keeps the previous ``d`` (zero at first).
         """
-        y = np.asarray(velocity_m_s, dtype=np.float64)
-        a_cmd = np.asarray(commanded_acc_m_s2, dtype=np.float64)
+        y = np.asarray(velocity_m_s, dtype=np.float64).tolist()
+        a_cmd = np.asarray(commanded_acc_m_s2, dtype=np.float64).tolist()
         prev = self.estimate
-        d_prev = np.zeros(3) if prev is None else prev.disturbance_m_s2
-        finite = math.isfinite(dt_s) and dt_s > 0.0 and bool(np.isfinite([*y, *a_cmd]).all())
+        d_prev = [0.0, 0.0, 0.0] if prev is None else prev.disturbance_m_s2.tolist()
+        finite = math.isfinite(dt_s) and dt_s > 0.0 and all(map(math.isfinite, y + a_cmd))
         if prev is None or not finite:
-            v = np.where(np.isfinite(y), y, 0.0)
-            d = d_prev.copy()
-            a_safe = np.where(np.isfinite(a_cmd), a_cmd, 0.0)
+            v = [c if math.isfinite(c) else 0.0 for c in y]
+            d = d_prev
+            a_safe = [c if math.isfinite(c) else 0.0 for c in a_cmd]
         else:
             l1, l2 = observer_gains(dt_s, self.params)
-            v_pred = prev.velocity_m_s + dt_s * (a_cmd + d_prev)
-            innovation = y - v_pred
-            v = v_pred + l1 * innovation
             limit = self.params.max_disturbance_m_s2
-            d = np.clip(d_prev + l2 * innovation, -limit, limit)
+            v, d = [], []
+            for v_old, a_i, d_i, y_i in zip(
+                prev.velocity_m_s.tolist(), a_cmd, d_prev, y, strict=True
+            ):
+                v_pred = v_old + dt_s * (a_i + d_i)
+                innovation = y_i - v_pred
+                v.append(v_pred + l1 * innovation)
+                d.append(min(max(d_i + l2 * innovation, -limit), limit))
             a_safe = a_cmd
-        self.estimate = DisturbanceEstimate(v, d, a_safe + d)
+        self.estimate = DisturbanceEstimate(
+            np.array(v), np.array(d), np.array([a + di for a, di in zip(a_safe, d, strict=True)])
+        )
         return self.estimate

@@ -36,15 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike
 
-from mission_service.core.rotations import (
-    attitude_error,
-    cross,
-    matrix_to_quat,
-    quat_to_matrix,
-)
-from mission_service.types import GRAVITY_M_S2, AttitudeRateSetpoint, FloatArray
-
-_E_Z = np.array([0.0, 0.0, 1.0])
+from mission_service.types import GRAVITY_M_S2, AttitudeRateSetpoint
 
 
 @dataclass(frozen=True)
@@ -95,27 +87,33 @@ class FlatSetpoint(AttitudeRateSetpoint):
         return self.thrust_saturated or self.rate_saturated
 
 
-def _vector3(name: str, value: ArrayLike) -> FloatArray:
+def _vector3(name: str, value: ArrayLike) -> tuple[float, float, float]:
     v = np.asarray(value, dtype=np.float64)
-    if v.shape != (3,) or not np.all(np.isfinite(v)):
+    if v.shape != (3,):
         raise ValueError(f"{name} must be a finite 3-vector, got {value!r}")
-    return v
+    x, y, z = v.tolist()
+    if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+        raise ValueError(f"{name} must be a finite 3-vector, got {value!r}")
+    return x, y, z
 
 
-def _clip_thrust_vector(params: FlatnessParams, t: FloatArray) -> FloatArray:
-    """``t`` clipped to ``f_min <= t_z`` and ``|t| <= f_cap`` (3.2, 3.6), altitude first.
+def _unit_quat(name: str, value: ArrayLike) -> tuple[float, float, float, float]:
+    """``q / |q|`` as floats; ``ValueError`` for a zero, non-finite or not-4 quaternion."""
+    q = np.asarray(value, dtype=np.float64)
+    if q.shape != (4,):
+        raise ValueError(f"{name} must be a quaternion (w, x, y, z), got {value!r}")
+    w, x, y, z = q.tolist()
+    norm = math.sqrt(w * w + x * x + y * y + z * z)
+    if not (math.isfinite(norm) and norm > 0.0):
+        raise ValueError("cannot normalise a zero or non-finite quaternion")
+    return w / norm, x / norm, y / norm, z / norm
 
-    The vertical part is clipped to ``[f_min, f_cap]``; the horizontal part is then scaled down
-    (direction kept) to ``sqrt(f_cap^2 - t_z^2)`` if it is longer.
-    """
-    f_cap = params.f_cap_m_s2
-    t_z = min(max(float(t[2]), params.f_min_m_s2), f_cap)
-    horizontal = t[:2]
-    h_norm = float(np.linalg.norm(horizontal))
-    h_max = math.sqrt(f_cap**2 - t_z**2)
-    if h_norm > h_max:
-        horizontal = horizontal * (h_max / h_norm)
-    return np.array([horizontal[0], horizontal[1], t_z])
+
+def _half_angle(cos_a: float, sin_a: float) -> tuple[float, float]:
+    """``(cos(a/2), sin(a/2))`` of an angle with ``cos a > -1``: ``sqrt((1 + cos a) / 2)`` and
+    ``sin a / (2 cos(a/2))``."""
+    c = math.sqrt(0.5 * (1.0 + cos_a))
+    return c, sin_a / (2.0 * c)
 
 
 def attitude_rate_setpoint(
@@ -131,45 +129,91 @@ def attitude_rate_setpoint(
     Without ``measured_attitude_q`` the rates are the pure feed-forward of the module docstring;
     with it, the attitude feedback ``U^T U_d omega_ff + K_att e`` is applied. Raises
     ``ValueError`` for non-finite inputs.
+
+    Computed on Python floats (one call costs a few microseconds; numpy's per-call overhead on
+    3-vectors made it 130 us). The desired attitude is built from the construction rather than
+    from the matrix: ``U_d = R_z(psi) R_y(theta) R_x(phi)`` (its x axis lies in the vertical plane
+    through ``x_c``), with ``z' = R_z(-psi) z_b = (x_c . z_b, y_c . z_b, z_b . e_z)``,
+    ``sin phi = -z'_y``, ``cos phi = |y_c x z_b|``, ``(sin theta, cos theta) = (z'_x, z'_z) /
+    cos phi``, so ``q_d = +-q_z(psi) q_y(theta) q_x(phi)`` (sign for ``w >= 0``, as
+    :func:`~mission_service.core.rotations.matrix_to_quat`).
     """
     if not (math.isfinite(yaw_rad) and math.isfinite(yaw_rate_rad_s)):
         raise ValueError(f"yaw and yaw rate must be finite, got {yaw_rad}, {yaw_rate_rad_s}")
-    jerk = _vector3("jerk", jerk_m_s3)
-    raw = _vector3("acceleration", acceleration_m_s2) + GRAVITY_M_S2 * _E_Z
-    t = _clip_thrust_vector(params, raw)
-    thrust_saturated = bool(np.any(t != raw))
+    jx, jy, jz = _vector3("jerk", jerk_m_s3)
+    ax, ay, az = _vector3("acceleration", acceleration_m_s2)
+    raw_z = az + GRAVITY_M_S2
 
-    f = float(np.linalg.norm(t))
-    z_b = t / f
-    x_c = np.array([math.cos(yaw_rad), math.sin(yaw_rad), 0.0])
-    y_c = np.array([-math.sin(yaw_rad), math.cos(yaw_rad), 0.0])
-    yz = cross(y_c, z_b)
-    yz_norm = float(np.linalg.norm(yz))  # >= z_b[2] > 0 since t_z >= f_min
-    x_b = yz / yz_norm
-    y_b = cross(z_b, x_b)
-    U_d = np.column_stack([x_b, y_b, z_b])
+    # thrust vector clipped to f_min <= t_z and |t| <= f_cap (3.2, 3.6), altitude first
+    f_cap = params.f_cap_m_s2
+    tz = min(max(raw_z, params.f_min_m_s2), f_cap)
+    tx, ty = ax, ay
+    h_norm = math.hypot(ax, ay)
+    h_max = math.sqrt(f_cap * f_cap - tz * tz)
+    if h_norm > h_max:
+        tx, ty = ax * (h_max / h_norm), ay * (h_max / h_norm)
+    thrust_saturated = tx != ax or ty != ay or tz != raw_z
 
-    h = (jerk - float(z_b @ jerk) * z_b) / f
-    p = -float(h @ y_b)
-    q = float(h @ x_b)
-    r = (q * float(z_b @ y_c) + yaw_rate_rad_s * float(x_b @ x_c)) / yz_norm
-    omega = np.array([p, q, r])
-    q_d = matrix_to_quat(U_d)
+    f = math.sqrt(tx * tx + ty * ty + tz * tz)
+    zx, zy, zz = tx / f, ty / f, tz / f
+    cy, sy = math.cos(yaw_rad), math.sin(yaw_rad)
+    # y_c x z_b with y_c = (-sin psi, cos psi, 0); |.| >= z_b . e_z > 0 since t_z >= f_min
+    yz_x, yz_y, yz_z = cy * zz, sy * zz, -sy * zy - cy * zx
+    yz_norm = math.sqrt(yz_x * yz_x + yz_y * yz_y + yz_z * yz_z)
+    xx, xy, xz = yz_x / yz_norm, yz_y / yz_norm, yz_z / yz_norm
+    # y_b = z_b x x_b
+    yx, yy, yyz = zy * xz - zz * xy, zz * xx - zx * xz, zx * xy - zy * xx
 
+    zj = zx * jx + zy * jy + zz * jz
+    hx, hy, hz = (jx - zj * zx) / f, (jy - zj * zy) / f, (jz - zj * zz) / f
+    p = -(hx * yx + hy * yy + hz * yyz)
+    q = hx * xx + hy * xy + hz * xz
+    z_dot_yc = -sy * zx + cy * zy
+    x_dot_xc = cy * xx + sy * xy
+    r = (q * z_dot_yc + yaw_rate_rad_s * x_dot_xc) / yz_norm
+
+    # q_d = q_z(psi) q_y(theta) q_x(phi), half angles
+    c_phi, s_phi = _half_angle(yz_norm, -z_dot_yc)
+    c_th, s_th = _half_angle(zz / yz_norm, (cy * zx + sy * zy) / yz_norm)
+    c_psi, s_psi = math.cos(0.5 * yaw_rad), math.sin(0.5 * yaw_rad)
+    tw, tx_, ty_, tz_ = c_th * c_phi, c_th * s_phi, s_th * c_phi, -s_th * s_phi
+    qw = c_psi * tw - s_psi * tz_
+    qx = c_psi * tx_ - s_psi * ty_
+    qy = c_psi * ty_ + s_psi * tx_
+    qz = c_psi * tz_ + s_psi * tw
+    if qw < 0.0:
+        qw, qx, qy, qz = -qw, -qx, -qy, -qz
+
+    wx, wy, wz = p, q, r
     if measured_attitude_q is not None:
-        U = quat_to_matrix(measured_attitude_q)
-        omega = U.T @ U_d @ omega + params.attitude_gain_1_s * attitude_error(
-            measured_attitude_q, q_d
-        )
-    omega_norm = float(np.linalg.norm(omega))
+        mw, mx, my, mz = _unit_quat("measured_attitude_q", measured_attitude_q)
+        # U^T U_d omega: the world vector U_d omega, rotated by the inverse of the measured q
+        vx = p * xx + q * yx + r * zx
+        vy = p * xy + q * yy + r * zy
+        vz = p * xz + q * yyz + r * zz
+        # v + 2 w (u x v) + 2 u x (u x v) with the conjugate (w, -u)
+        cx, cy_, cz = -(my * vz - mz * vy), -(mz * vx - mx * vz), -(mx * vy - my * vx)
+        ccx, ccy, ccz = -(my * cz - mz * cy_), -(mz * cx - mx * cz), -(mx * cy_ - my * cx)
+        wx = vx + 2.0 * (mw * cx + ccx)
+        wy = vy + 2.0 * (mw * cy_ + ccy)
+        wz = vz + 2.0 * (mw * cz + ccz)
+        # attitude error (rotations.attitude_error): q_e = q_m* q_d, e = 2 sign(w_e) v_e
+        ew = mw * qw + mx * qx + my * qy + mz * qz
+        ex = mw * qx - qw * mx - (my * qz - mz * qy)
+        ey = mw * qy - qw * my - (mz * qx - mx * qz)
+        ez = mw * qz - qw * mz - (mx * qy - my * qx)
+        gain = 2.0 * params.attitude_gain_1_s * (-1.0 if ew < 0.0 else 1.0)
+        wx, wy, wz = wx + gain * ex, wy + gain * ey, wz + gain * ez
+    omega_norm = math.sqrt(wx * wx + wy * wy + wz * wz)
     rate_saturated = omega_norm > params.omega_max_rad_s
     if rate_saturated:
-        omega = omega * (params.omega_max_rad_s / omega_norm)
+        k = params.omega_max_rad_s / omega_norm
+        wx, wy, wz = wx * k, wy * k, wz * k
 
     return FlatSetpoint(
         thrust_norm=min(max(f / GRAVITY_M_S2 * params.hover_thrust, 0.0), 1.0),
-        attitude_q=q_d,
-        body_rates_rad_s=omega,
+        attitude_q=np.array([qw, qx, qy, qz]),
+        body_rates_rad_s=np.array([wx, wy, wz]),
         thrust_m_s2=f,
         thrust_saturated=thrust_saturated,
         rate_saturated=rate_saturated,

@@ -64,9 +64,14 @@ jerk_max``) to bring their Hessian near the slacks'. Settings: ``eps_abs = eps_r
 ``rho = 1``, ``polishing`` off, ``max_iter = 4000``, ``check_termination = 5``; on cold-started
 random problems (tests) the per-axis jerks agree with a dense scipy solution to < 1e-3 m/s^3
 (3e-4 measured); the block layout needs ``eps = 1e-7`` for that (its residuals are taken over
-all axes). Measured in the benchmark's closed loop (2000 steps, shared 2-core machine): bare
-OSQP 26 us median per step for the three axes (per_axis) vs 36 us (block), but the step itself
-217 us vs 180 us median, the Python side of three OSQP wrapper calls dominating.
+all axes).
+
+Per step the work outside OSQP is two small matrix products (built once, below): ``q``, ``l``
+and ``u`` of every problem are affine in the step's inputs, so they are one product
+``y = M theta + c`` with ``theta = (p, v, a_cmd, d, p_ref, v_ref, a_ref, floor)`` (rows 0..Np,
+flattened; ``MpcTracker.theta``), ``c`` holding the constant rows and OSQP's infinity for the
+unbounded ones; and the prediction ``x[k] = Phi_k x0 + Gam_k j`` is one product with the stacked
+``Phi``, ``Gam``.
 A ``solved inaccurate`` or ``maximum iterations reached`` iterate is used only if it violates
 no constraint row by more than ``violation_tol``; any other status, a non-finite input or an
 OSQP exception gives the braking fallback (``fallback=True``): the acceleration is driven toward
@@ -76,6 +81,7 @@ OSQP exception gives the braking fallback (``fallback=True``): the acceleration 
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass, field
 from typing import Any, Literal
@@ -85,15 +91,16 @@ import osqp
 import scipy.linalg
 import scipy.sparse as sp
 
-from mission_service.config import Config
 from mission_service.types import GRAVITY_M_S2, FloatArray, ReferenceWindow
 
 CostForm = Literal["tracking", "thesis"]
 QpLayout = Literal["per_axis", "block"]
 
+_SOLVED = int(osqp.SolverStatus.OSQP_SOLVED)
 _ACCEPTABLE_WITH_CHECK = frozenset(
-    {osqp.SolverStatus.OSQP_SOLVED_INACCURATE, osqp.SolverStatus.OSQP_MAX_ITER_REACHED}
+    {int(osqp.SolverStatus.OSQP_SOLVED_INACCURATE), int(osqp.SolverStatus.OSQP_MAX_ITER_REACHED)}
 )
+_OSQP_INFTY = float(osqp.constant("OSQP_INFTY"))
 _Z_AXIS = 2
 
 
@@ -119,6 +126,9 @@ class MpcParams:
     floor_slack_weight: float = 1.0e3
     slack_quadratic_weight: float = 1.0e2
     layout: QpLayout = "per_axis"
+    exact_unconstrained: bool = False
+    """Take the closed-form optimum of a problem when no jerk, acceleration or floor row binds
+    (its exact solution; OSQP is skipped for it; module doc, ``MpcTracker``)."""
     eps_abs: float = 1.0e-6
     eps_rel: float = 1.0e-6
     max_iter: int = 4000
@@ -151,22 +161,6 @@ class MpcParams:
             )
         if min(self.w_pos, self.w_vel, self.w_acc) < 0.0:
             raise ValueError("MpcParams weights must be >= 0")
-
-    @classmethod
-    def from_config(cls, cfg: Config) -> MpcParams:
-        """The ``[mpc]`` section (control period = 1 / rate_hz, f_max = cfg.f_max_m_s2)."""
-        m = cfg.mpc
-        return cls(
-            dt_s=m.dt,
-            horizon=m.horizon,
-            gamma=m.gamma,
-            jerk_max_m_s3=m.jerk_max,
-            acc_max_m_s2=m.acc_max,
-            f_min_m_s2=m.f_min,
-            f_max_m_s2=cfg.f_max_m_s2,
-            cost=m.cost,
-            control_period_s=1.0 / m.rate_hz,
-        )
 
     @property
     def period_s(self) -> float:
@@ -237,25 +231,36 @@ class MpcOutput:
     fallback: bool
 
 
-_OSQP_INFTY = float(osqp.constant("OSQP_INFTY"))
+@dataclass(frozen=True, eq=False)
+class QpData:
+    """One OSQP problem of a step: ``min 1/2 z^T P z + q^T z`` subject to
+    ``lower <= A z <= upper`` (``P`` the full symmetric matrix, dense; OSQP gets its upper
+    triangle). Unbounded rows carry ``+-OSQP_INFTY``."""
+
+    P: FloatArray
+    A: FloatArray
+    q: FloatArray
+    lower: FloatArray
+    upper: FloatArray
 
 
 def _update_and_solve(
     solver: osqp.OSQP, q: FloatArray, lo: FloatArray, hi: FloatArray
 ) -> tuple[FloatArray, Any]:
     """``update(q, l, u)`` + ``solve()`` on OSQP's extension object, without the wrapper's
-    per-call bookkeeping (an ``importlib`` constant lookup in ``update``, two namespaces built in
-    ``solve``: together more than the solve itself for this size). Same semantics: bounds are
-    clipped to OSQP's infinity, the solution is copied out, ``info`` has ``status_val``,
-    ``status``, ``iter`` and ``run_time``."""
+    per-call bookkeeping (an ``importlib`` constant lookup and two clips in ``update``, two
+    namespaces built in ``solve``: about 20 us per call, several times the solve of one axis).
+    The bounds come already clipped to OSQP's infinity (the constant ``c`` of the module doc);
+    the solution is a fresh array; ``info`` has ``status_val``, ``status``, ``iter`` and
+    ``run_time``."""
     ext = getattr(solver, "_solver", None)
     if ext is None:  # another osqp layout: the public API
         solver.update(q=q, l=lo, u=hi)
         res = solver.solve(raise_error=False)
         return np.asarray(res.x), res.info
-    ext.update_data_vec(q=q, l=np.maximum(lo, -_OSQP_INFTY), u=np.minimum(hi, _OSQP_INFTY))
+    ext.update_data_vec(q=q, l=lo, u=hi)
     ext.solve()
-    return np.array(ext.solution.x), ext.info
+    return ext.solution.x, ext.info
 
 
 def model_matrices(dt_s: float) -> tuple[FloatArray, FloatArray]:
@@ -263,16 +268,6 @@ def model_matrices(dt_s: float) -> tuple[FloatArray, FloatArray]:
     a = np.array([[1.0, dt_s, dt_s * dt_s / 2.0], [0.0, 1.0, dt_s], [0.0, 0.0, 1.0]])
     b = np.array([dt_s**3 / 6.0, dt_s**2 / 2.0, dt_s])
     return a, b
-
-
-def rollout(x0: FloatArray, jerks: FloatArray, dt_s: float) -> FloatArray:
-    """States ``(len(jerks) + 1, 3, n_axes)`` of eq. (2.8) from ``x0`` (3, n_axes), jerks (N, n)."""
-    a, b = model_matrices(dt_s)
-    out = np.empty((jerks.shape[0] + 1, *x0.shape))
-    out[0] = x0
-    for k in range(jerks.shape[0]):
-        out[k + 1] = a @ out[k] + np.outer(b, jerks[k])
-    return out
 
 
 @dataclass(frozen=True, eq=False)
@@ -337,61 +332,239 @@ class AxisQp:
         """Number of decision variables."""
         return int(self.P.shape[0])
 
-    def vectors(
-        self,
-        x0: FloatArray,
-        ref: FloatArray,
-        jerk_ref: FloatArray,
-        acc_bounds: tuple[float, float],
-        floor: FloatArray | None,
-    ) -> tuple[FloatArray, FloatArray, FloatArray]:
-        """``q, l, u`` for state ``x0`` (3,), reference rows 1..N ``ref`` (N, 3), ``jerk_ref`` (N,),
-        the physical acceleration box and (floor axis) the floor rows 1..N.
+    def affine(self, acc_box: tuple[float, float]) -> tuple[FloatArray, FloatArray]:
+        """``(M, c)`` with ``(q, l, u) = M u + c`` (stacked) for the axis inputs
+        ``u = (x0 (3), d, ref rows 0..N (N + 1, 3) row-major, floor rows 0..N)``.
 
-        ``q_j = 2 (sum_k Gam_k^T W_k (Phi_k x0 - r_k) - gamma j_ref)`` (gradient of the cost).
+        ``x0 = (p, v, a)`` is the physical state (``a = a_cmd + d``), ``ref[k] = (p, v, a)_ref``,
+        ``acc_box`` the commanded-acceleration box (the physical box is shifted by ``d``).
+        From the cost gradient ``q_j = 2 jmax (sum_k Gam_k^T W_k (Phi_k x0 - ref[k]) - gamma
+        j_ref)``, ``j_ref[i] = (a_ref[i+1] - a_ref[i]) / dt`` (zero for the thesis cost), the
+        slack costs, and the rows of ``C`` (k = 1..N): jerk ``+-jmax``; acceleration
+        ``u = a_max + d - Phi_k[2] x0``, ``l = a_min + d - Phi_k[2] x0``; ``s_a >= 0``; floor
+        ``l = floor[k] - Phi_k[0] x0``; ``s_f >= 0``. ``c`` is ``+-inf`` on the unbounded rows
+        (``M`` is zero there).
         """
         p = self.params
-        n, inf = p.horizon, np.inf
-        free = self.phi @ x0
-        err = free - ref
-        q = self.lin_const.copy()
-        grad = np.einsum("kai,kab,kb->i", self.gam, self.stage, err) - p.gamma * jerk_ref
-        q[:n] = 2.0 * p.jerk_max_m_s3 * grad
-        jmax = np.full(n, p.jerk_max_m_s3)
-        zeros, infs = np.zeros(n), np.full(n, inf)
-        lo_parts = [-jmax, -infs, acc_bounds[0] - free[:, 2], zeros]
-        hi_parts = [jmax, acc_bounds[1] - free[:, 2], infs, infs]
-        if floor is not None:
-            lo_parts += [floor - free[:, 0], zeros]
-            hi_parts += [infs, infs]
-        return q, np.concatenate(lo_parts), np.concatenate(hi_parts)
+        n, rows = p.horizon, p.horizon + 1
+        ref0, floor0 = 4, 4 + 3 * rows
+        n_var, n_con = self.n_var, int(self.C.shape[0])
+        lo0, hi0 = n_var, n_var + n_con
+        m = np.zeros((n_var + 2 * n_con, 4 + 4 * rows))
+        c = np.concatenate([self.lin_const, np.full(n_con, -np.inf), np.full(n_con, np.inf)])
+        scale = 2.0 * p.jerk_max_m_s3
+        m[:n, 0:3] = scale * np.einsum("kai,kab,kbc->ic", self.gam, self.stage, self.phi)
+        ref_w = -scale * np.einsum("kai,kab->ikb", self.gam, self.stage)  # ref rows 1..N
+        m[:n, ref0 + 3 : floor0] = ref_w.reshape(n, 3 * n)
+        k = np.arange(n)
+        if p.cost != "thesis":
+            jerk_w = scale * p.gamma / p.dt_s
+            m[k, ref0 + 3 * (k + 1) + 2] -= jerk_w
+            m[k, ref0 + 3 * k + 2] += jerk_w
+        c[lo0 + k], c[hi0 + k] = -p.jerk_max_m_s3, p.jerk_max_m_s3
+        free_acc = self.phi[:, 2, :]
+        for row, bound, end in ((n + k, acc_box[1], hi0), (2 * n + k, acc_box[0], lo0)):
+            m[end + row, 0:3] = -free_acc
+            m[end + row, 3] = 1.0
+            c[end + row] = bound
+        c[lo0 + 3 * n + k] = 0.0
+        if self.has_floor:
+            m[lo0 + 4 * n + k, 0:3] = -self.phi[:, 0, :]
+            m[lo0 + 4 * n + k, floor0 + 1 + k] = 1.0
+            c[lo0 + 4 * n + k] = 0.0
+            c[lo0 + 5 * n + k] = 0.0
+        return m, c
+
+    def slack_dual(self) -> FloatArray:
+        """OSQP's dual ``y`` (``P z + q + C^T y = 0``) at a solution with every slack 0 and no
+        jerk, acceleration or floor row active: ``-weight`` on the ``s >= 0`` rows, 0 elsewhere."""
+        n = self.params.horizon
+        y = np.zeros(self.C.shape[0])
+        y[3 * n : 4 * n] = -self.params.acc_slack_weight
+        if self.has_floor:
+            y[5 * n : 6 * n] = -self.params.floor_slack_weight
+        return y
+
+
+def _axis_selection(axis: int, horizon: int) -> FloatArray:
+    """``S`` with ``u_axis = S theta``: the inputs of :meth:`AxisQp.affine` from ``theta``
+    (:meth:`MpcTracker.theta`); ``x0 = (p, v, a_cmd + d)``."""
+    rows = horizon + 1
+    s = np.zeros((4 + 4 * rows, _theta_size(horizon)))
+    for i, col in enumerate((axis, 3 + axis, 6 + axis, 9 + axis)):
+        s[i, col] = 1.0
+    s[2, 9 + axis] = 1.0  # a = a_cmd + d
+    for k in range(rows):
+        for quantity in range(3):
+            s[4 + 3 * k + quantity, 12 + 3 * rows * quantity + 3 * k + axis] = 1.0
+        s[4 + 3 * rows + k, 12 + 9 * rows + k] = 1.0
+    return s
+
+
+def _theta_size(horizon: int) -> int:
+    """``len(theta)``: 12 state entries, 10 per reference row, the constant 1."""
+    return 13 + 10 * (horizon + 1)
+
+
+def _output_map(params: MpcParams, phi: FloatArray, gam: FloatArray) -> FloatArray:
+    """``O`` with ``O (theta, w) = (predicted.ravel(), a_cmd + period j[0], j[0], gap)``.
+
+    ``w`` are the scaled jerks axis-major (``j[i, ax] = jerk_max w[ax N + i]``);
+    ``predicted[k, q, ax] = (Phi_k x0)[q] + (Gam_k j[:, ax])[q]`` with ``Phi_0 = I``,
+    ``Gam_0 = 0``, ``x0 = (p, v, a_cmd + d)`` (eq. 2.8 condensed); ``gap[k-1] = z[k] -
+    floor[k]``, k = 1..N."""
+    n, rows = params.horizon, params.horizon + 1
+    n_theta, jmax = _theta_size(n), params.jerk_max_m_s3
+    phi_all = np.concatenate([np.eye(3)[None], phi])
+    gam_all = np.concatenate([np.zeros((1, 3, n)), gam])
+    out = np.zeros((9 * rows + 6 + n, n_theta + 3 * n))
+    for k, q, ax in itertools.product(range(rows), range(3), range(3)):
+        row = 9 * k + 3 * q + ax
+        for c in range(3):
+            out[row, 3 * c + ax] = phi_all[k, q, c]
+        out[row, 9 + ax] = phi_all[k, q, 2]  # the disturbance part of a
+        out[row, n_theta + n * ax : n_theta + n * (ax + 1)] = jmax * gam_all[k, q]
+    for ax in range(3):
+        out[9 * rows + ax, 6 + ax] = 1.0
+        out[9 * rows + ax, n_theta + n * ax] = params.period_s * jmax
+        out[9 * rows + 3 + ax, n_theta + n * ax] = jmax
+    for k in range(1, rows):
+        out[9 * rows + 5 + k] = out[9 * k + 3 * 0 + _Z_AXIS]
+        out[9 * rows + 5 + k, 12 + 9 * rows + k] = -1.0
+    return out
 
 
 @dataclass(frozen=True, eq=False)
 class _Group:
-    """One OSQP problem and the axes it holds (one axis, or all three for the block layout)."""
+    """One OSQP problem: the axes it holds (one, or all three for the block layout; its
+    variables are their scaled jerks first, axis-major, then the slacks), where its ``q``,
+    ``l``, ``u`` lie in ``Y theta`` (``rows``; ``q``, ``lower``, ``upper`` within them), where
+    its closed-form jerks and their constraint residuals lie in ``H theta``, and the primal and
+    dual warm start of a closed-form solution."""
 
     solver: osqp.OSQP
     axes: tuple[int, ...]
-    offsets: tuple[int, ...]
+    P: FloatArray
     C: FloatArray
+    rows: slice
+    q: slice
+    lower: slice
+    upper: slice
+    w: slice
+    residual: slice
+    x_closed: FloatArray
+    y_closed: FloatArray
+
+
+_ONE = np.ones(1)
+_min = np.minimum.reduce  # the ufunc method: no Python frames of ndarray.min
+_CLOSED_FORM_MARGIN = 1.0e-9
+"""A closed-form solution is taken when every residual is at least this (scaled units), so that
+rounding cannot put a command past a bound."""
 
 
 class MpcTracker:
-    """Receding-horizon jerk MPC (eq. 3.1-3.7); OSQP problems built once, vectors per step."""
+    """Receding-horizon jerk MPC (eq. 3.1-3.7); OSQP problems built once, vectors per step.
+
+    Everything a step needs besides OSQP is affine in ``theta`` (:meth:`theta`, ending in 1),
+    so it is one product with a matrix built here:
+
+    * ``Y theta``: ``q``, ``l``, ``u`` of every problem (the constants in the last column,
+      OSQP's infinity on the unbounded rows); after the solve, ``O (theta, w)``
+      (:func:`_output_map`) gives the prediction, the next command and the floor margin;
+    * ``H theta`` (``exact_unconstrained``): the unconstrained optimum of every axis with its
+      slacks at 0 (``w = -P_ww^-1 q_w``), the residuals of its jerk, acceleration and floor rows
+      (``>= 0`` when met), and ``O`` composed with it. When an axis's residuals are all >= 0
+      its QP's exact solution is ``(w, 0)`` (KKT: stationarity holds with the duals of the
+      ``s >= 0`` rows at ``-weight <= 0`` and every other dual 0), and OSQP is skipped for its
+      problem; OSQP is warm-started from that solution the next time it runs.
+    """
 
     def __init__(self, params: MpcParams) -> None:
         self.params = params
-        self._qps = tuple(AxisQp.build(params, has_floor=(ax == _Z_AXIS)) for ax in range(3))
-        layout = [(0,), (1,), (2,)] if params.layout == "per_axis" else [(0, 1, 2)]
-        self._groups = tuple(self._make_group(axes) for axes in layout)
+        n, rows = params.horizon, params.horizon + 1
+        n_theta = _theta_size(n)
         self._lower, self._upper = params.acc_lower_m_s2, params.acc_upper_m_s2
+        self._qps = tuple(AxisQp.build(params, has_floor=(ax == _Z_AXIS)) for ax in range(3))
+        axis_maps = [self._axis_map(ax) for ax in range(3)]
+        closed = [self._closed_form(ax, axis_maps[ax]) for ax in range(3)]
+        n_res = [c[1].shape[0] for c in closed]
+        layout = [(0,), (1,), (2,)] if params.layout == "per_axis" else [(0, 1, 2)]
+        qp_rows: list[FloatArray] = []
+        groups = []
+        for axes in layout:
+            first, n_ax = axes[0], len(axes)
+            start = sum(part.shape[0] for part in qp_rows)
+            perm = self._jerks_first(axes)
+            for i in range(3):  # q, l, u of every axis of the group
+                block = np.vstack([axis_maps[ax][i] for ax in axes])
+                qp_rows.append(block[perm] if i == 0 else block)
+            n_var = sum(self._qps[ax].n_var for ax in axes)
+            n_con = sum(int(self._qps[ax].C.shape[0]) for ax in axes)
+            res0 = 3 * n + sum(n_res[:first])
+            where = (
+                slice(start, start + n_var + 2 * n_con),
+                slice(0, n_var),
+                slice(n_var, n_var + n_con),
+                slice(n_var + n_con, n_var + 2 * n_con),
+                slice(n * first, n * (first + n_ax)),
+                slice(res0, res0 + sum(n_res[first : first + n_ax])),
+            )
+            groups.append(self._make_group(axes, perm, where))
+        self._groups = tuple(groups)
+        self._qp_map = np.vstack(qp_rows)
+        out_map = _output_map(params, self._qps[0].phi, self._qps[0].gam)
+        w_map = np.vstack([c[0] for c in closed])
+        out_closed = out_map[:, :n_theta] + out_map[:, n_theta:] @ w_map
+        self._head_map = np.vstack([w_map, *[c[1] for c in closed], out_closed])
+        self._all_residuals = slice(3 * n, 3 * n + sum(n_res))
+        self._head_out = slice(self._all_residuals.stop, None)
+        self._out_map = out_map
+        self._n_pred = 9 * rows
+        self._floor_cols = slice(12 + 9 * rows + 1, 12 + 10 * rows)
+        self._closed_last: list[FloatArray | None] = [None] * len(groups)
 
-    def _make_group(self, axes: tuple[int, ...]) -> _Group:
+    def _axis_map(self, axis: int) -> list[FloatArray]:
+        """``[M_q, M_l, M_u]`` of one axis on ``theta``, the constants (OSQP's infinity for
+        the unbounded rows) in the last column."""
+        qp = self._qps[axis]
+        m, c = qp.affine((float(self._lower[axis]), float(self._upper[axis])))
+        m = m @ _axis_selection(axis, self.params.horizon)
+        m[:, -1] = np.clip(c, -_OSQP_INFTY, _OSQP_INFTY)
+        n_var, n_con = qp.n_var, int(qp.C.shape[0])
+        cuts = [0, n_var, n_var + n_con, n_var + 2 * n_con]
+        return [m[cuts[i] : cuts[i + 1]] for i in range(3)]
+
+    def _closed_form(self, axis: int, maps: list[FloatArray]) -> tuple[FloatArray, FloatArray]:
+        """``(K, R)``: the unconstrained scaled jerks ``w = K theta`` (slacks 0) and the
+        residuals ``R theta`` (>= 0 when met) of the rows of ``C`` that hold jerks: ``C_w w - l``
+        for a finite ``l``, ``u - C_w w`` for a finite ``u``."""
+        qp, n = self._qps[axis], self.params.horizon
+        m_q, m_l, m_u = maps
+        k = np.asarray(-np.linalg.solve(qp.P[:n, :n], m_q[:n]), dtype=np.float64)
+        c_w = qp.C[:, :n]
+        holds = np.any(c_w != 0.0, axis=1)
+        lower_ok = holds & (m_l[:, -1] > -_OSQP_INFTY)
+        upper_ok = holds & (m_u[:, -1] < _OSQP_INFTY)
+        residuals: FloatArray = np.vstack([(c_w @ k - m_l)[lower_ok], (m_u - c_w @ k)[upper_ok]])
+        return k, residuals
+
+    def _jerks_first(self, axes: tuple[int, ...]) -> FloatArray:
+        """The permutation of a group's block variables putting every axis's jerks first."""
+        offsets = np.cumsum([0] + [self._qps[ax].n_var for ax in axes])
+        n = self.params.horizon
+        jerks = [np.arange(o, o + n) for o in offsets[:-1]]
+        slacks = [np.arange(o + n, e) for o, e in itertools.pairwise(offsets)]
+        return np.concatenate(jerks + slacks)
+
+    def _make_group(
+        self, axes: tuple[int, ...], perm: FloatArray, where: tuple[slice, ...]
+    ) -> _Group:
+        """The OSQP problem of ``axes`` (variables permuted by ``perm``), set up once;
+        ``where`` = (rows, q, lower, upper, w, residual) of :class:`_Group`."""
         qps = [self._qps[ax] for ax in axes]
-        p_mat = scipy.linalg.block_diag(*[qp.P for qp in qps])
-        c_mat = scipy.linalg.block_diag(*[qp.C for qp in qps])
-        offsets = tuple(int(v) for v in np.cumsum([0] + [qp.n_var for qp in qps[:-1]]))
+        p_mat = scipy.linalg.block_diag(*[qp.P for qp in qps])[np.ix_(perm, perm)]
+        c_mat = scipy.linalg.block_diag(*[qp.C for qp in qps])[:, perm]
         n_rows = c_mat.shape[0]
         solver = osqp.OSQP()
         pr = self.params
@@ -410,69 +583,123 @@ class MpcTracker:
             rho=pr.rho,
             warm_starting=True,
         )
-        return _Group(solver, axes, offsets, c_mat)
+        rows, q, lower, upper, w, residual = where
+        y_closed = np.concatenate([qp.slack_dual() for qp in qps])
+        return _Group(
+            solver,
+            axes,
+            p_mat,
+            c_mat,
+            rows,
+            q,
+            lower,
+            upper,
+            w,
+            residual,
+            np.zeros(p_mat.shape[0]),
+            y_closed,
+        )
+
+    def theta(self, state: MpcInput, reference: ReferenceWindow) -> FloatArray:
+        """The step's inputs as one vector: ``(p, v, a_cmd, d)``, the reference's position,
+        velocity and acceleration (rows 0..Np, row-major), its floor (rows 0..Np), and 1.
+
+        Raises ``ValueError`` when the shapes do not match the horizon."""
+        self._check_shapes(reference)
+        theta = np.concatenate(
+            (
+                state.position_m,
+                state.velocity_m_s,
+                state.acceleration_m_s2,
+                state.disturbance_m_s2,
+                reference.position_m,
+                reference.velocity_m_s,
+                reference.acceleration_m_s2,
+                reference.floor_z_m,
+                _ONE,
+            ),
+            axis=None,
+            dtype=np.float64,
+        )
+        if theta.shape[0] != self._qp_map.shape[1]:
+            raise ValueError("MpcInput position, velocity, acceleration, disturbance must be (3,)")
+        return theta
+
+    def qp_data(self, state: MpcInput, reference: ReferenceWindow) -> tuple[QpData, ...]:
+        """The OSQP problems ``step`` solves for these inputs (one per axis, or one block; each
+        problem's variables are its axes' scaled jerks ``j / jerk_max``, axis-major, then the
+        slacks), for baselines and checks. Raises ``ValueError`` on bad shapes or non-finite
+        inputs."""
+        theta = self.theta(state, reference)
+        if not math.isfinite(theta @ theta):
+            raise ValueError("MpcTracker.qp_data needs finite inputs")
+        y = self._qp_map @ theta
+        out = []
+        for g in self._groups:
+            y_g = y[g.rows]
+            out.append(QpData(g.P, g.C, y_g[g.q].copy(), y_g[g.lower].copy(), y_g[g.upper].copy()))
+        return tuple(out)
 
     def step(self, state: MpcInput, reference: ReferenceWindow) -> MpcOutput:
         """Solve the horizon from ``state`` against ``reference`` (rows 0..Np); never raises on
         a solver failure or non-finite input (returns the braking fallback instead)."""
         p = self.params
-        n = p.horizon
-        self._check_shapes(reference)
-        d = np.asarray(state.disturbance_m_s2, dtype=np.float64)
-        a_cmd = np.asarray(state.acceleration_m_s2, dtype=np.float64)
-        x0 = np.stack(
-            [
-                np.asarray(state.position_m, dtype=np.float64),
-                np.asarray(state.velocity_m_s, dtype=np.float64),
-                a_cmd + d,
-            ]
-        )
-        ref = np.stack(
-            [reference.position_m, reference.velocity_m_s, reference.acceleration_m_s2], axis=1
-        )
-        floor = np.asarray(reference.floor_z_m, dtype=np.float64)[1:]
-        inputs_ok = all(np.isfinite(v).all() for v in (x0, ref, floor, d))
-        if not inputs_ok:
-            return self._fallback(x0, a_cmd, d, floor, "non-finite input", 0, 0.0)
-        jerk_ref = (
-            np.zeros((n, 3)) if p.cost == "thesis" else np.diff(ref[:, 2, :], axis=0) / p.dt_s
-        )
-        lower, upper = self._lower + d, self._upper + d
-        jerks = np.empty((n, 3))
-        iterations, solve_us, statuses = 0, 0.0, []
-        for group in self._groups:
-            parts = [
-                self._qps[ax].vectors(
-                    x0[:, ax],
-                    ref[1:, :, ax],
-                    jerk_ref[:, ax],
-                    (float(lower[ax]), float(upper[ax])),
-                    floor if ax == _Z_AXIS else None,
-                )
-                for ax in group.axes
-            ]
-            q, lo, hi = (np.concatenate([part[i] for part in parts]) for i in range(3))
+        theta = self.theta(state, reference)
+        if not math.isfinite(theta @ theta):  # sum of squares: no warning on inf or nan
+            return self._fallback(theta, "non-finite input", 0, 0.0)
+        head: FloatArray | None = None
+        y: FloatArray | None = None
+        if p.exact_unconstrained:
+            head = self._head_map @ theta
+        else:
+            y = self._qp_map @ theta
+        if head is not None and _min(head[self._all_residuals]) >= _CLOSED_FORM_MARGIN:
+            self._closed_last = [head] * len(self._groups)
+            return self._output(head[self._head_out], "solved", 0, 0.0, False)
+        iterations, solve_us = 0, 0.0
+        statuses: list[str] = []
+        w_parts: list[FloatArray] = []
+        for i, group in enumerate(self._groups):
+            if head is not None and _min(head[group.residual]) >= _CLOSED_FORM_MARGIN:
+                self._closed_last[i] = head
+                statuses.append("solved")
+                w_parts.append(head[group.w])
+                continue
+            y_g = (self._qp_map[group.rows] @ theta) if y is None else y[group.rows]
+            q, lo, hi = y_g[group.q], y_g[group.lower], y_g[group.upper]
             try:
+                self._warm_start_closed(i)
                 x, info = _update_and_solve(group.solver, q, lo, hi)
             except Exception as err:  # any solver error becomes the fallback
-                return self._fallback(
-                    x0, a_cmd, d, floor, f"osqp error: {err}", iterations, solve_us
-                )
-            iterations += int(info.iter)
-            solve_us += float(info.run_time) * 1.0e6
-            status_val = osqp.SolverStatus(info.status_val)
-            statuses.append(str(info.status))
-            usable = status_val == osqp.SolverStatus.OSQP_SOLVED or (
+                return self._fallback(theta, f"osqp error: {err}", iterations, solve_us)
+            iterations += info.iter
+            solve_us += info.run_time * 1.0e6
+            status_val = info.status_val
+            usable = status_val == _SOLVED or (
                 status_val in _ACCEPTABLE_WITH_CHECK
                 and _violation(group.C, x, lo, hi) <= p.violation_tol
             )
             if not usable:
-                return self._fallback(x0, a_cmd, d, floor, str(info.status), iterations, solve_us)
-            for ax, off in zip(group.axes, group.offsets, strict=True):
-                jerks[:, ax] = x[off : off + n]
-        jerks = np.clip(jerks, -1.0, 1.0) * p.jerk_max_m_s3
+                return self._fallback(theta, str(info.status), iterations, solve_us)
+            statuses.append(info.status)
+            w_parts.append(x[: p.horizon * len(group.axes)])
+        w = w_parts[0] if len(w_parts) == 1 else np.concatenate(w_parts)
+        np.minimum(np.maximum(w, -1.0, out=w), 1.0, out=w)
         status = statuses[0] if len(set(statuses)) == 1 else "/".join(statuses)
-        return self._output(x0, a_cmd, jerks, floor, status, iterations, solve_us, False)
+        out = self._out_map @ np.concatenate((theta, w))
+        return self._output(out, status, iterations, solve_us, False)
+
+    def _warm_start_closed(self, i: int) -> None:
+        """Warm-start group ``i`` from the closed-form solution of the last step, if that step
+        skipped OSQP for it (OSQP's own warm start is its last solve)."""
+        head = self._closed_last[i]
+        if head is None:
+            return
+        group = self._groups[i]
+        x = group.x_closed.copy()
+        x[: self.params.horizon * len(group.axes)] = head[group.w]
+        group.solver.warm_start(x=x, y=group.y_closed)
+        self._closed_last[i] = None
 
     def _check_shapes(self, reference: ReferenceWindow) -> None:
         rows = self.params.horizon + 1
@@ -485,51 +712,41 @@ class MpcTracker:
             raise ValueError(f"ReferenceWindow.dt_s {reference.dt_s} != MPC dt {self.params.dt_s}")
 
     def _fallback(
-        self,
-        x0: FloatArray,
-        a_cmd: FloatArray,
-        d: FloatArray,
-        floor: FloatArray,
-        status: str,
-        iterations: int,
-        solve_us: float,
+        self, theta: FloatArray, status: str, iterations: int, solve_us: float
     ) -> MpcOutput:
-        """Braking: ``a_des = clip(-v / T_brake)``, ``j = clip((a_des - a) / dt, +-jerk_max)``."""
+        """Braking: ``a_des = clip(-v / T_brake)``, ``j = clip((a_des - a) / dt, +-jerk_max)``.
+
+        Non-finite inputs read as 0; a NaN or -inf floor row as no floor (-max float), +inf
+        as an impossible one (max float)."""
         p = self.params
-        x_safe = np.nan_to_num(x0, nan=0.0, posinf=0.0, neginf=0.0)
-        a_safe = np.nan_to_num(a_cmd, nan=0.0, posinf=0.0, neginf=0.0)
-        d_safe = np.nan_to_num(d, nan=0.0, posinf=0.0, neginf=0.0)
-        x_safe[2] = a_safe + d_safe
-        a_des = np.clip(-x_safe[1] / p.fallback_brake_time_s, self._lower, self._upper)
-        jerk = np.clip((a_des - a_safe) / p.dt_s, -p.jerk_max_m_s3, p.jerk_max_m_s3)
-        jerks = np.tile(jerk, (p.horizon, 1))
-        floor_safe = np.nan_to_num(floor, nan=-np.inf)
-        return self._output(x_safe, a_safe, jerks, floor_safe, status, iterations, solve_us, True)
+        safe = np.nan_to_num(theta, nan=0.0, posinf=0.0, neginf=0.0)
+        floor = theta[self._floor_cols]
+        safe[self._floor_cols] = np.nan_to_num(floor, nan=-np.finfo(np.float64).max)
+        a_des = np.clip(-safe[3:6] / p.fallback_brake_time_s, self._lower, self._upper)
+        jerk = np.clip((a_des - safe[6:9]) / p.dt_s, -p.jerk_max_m_s3, p.jerk_max_m_s3)
+        w = np.repeat(jerk / p.jerk_max_m_s3, p.horizon)  # axis-major
+        out = self._out_map @ np.concatenate((safe, w))
+        return self._output(out, status, iterations, solve_us, True)
 
     def _output(
-        self,
-        x0: FloatArray,
-        a_cmd: FloatArray,
-        jerks: FloatArray,
-        floor: FloatArray,
-        status: str,
-        iterations: int,
-        solve_us: float,
-        fallback: bool,
+        self, out: FloatArray, status: str, iterations: int, solve_us: float, fallback: bool
     ) -> MpcOutput:
-        p = self.params
-        predicted = rollout(x0, jerks, p.dt_s)
-        gap = predicted[1:, 0, _Z_AXIS] - floor
-        acc = np.clip(a_cmd + jerks[0] * p.period_s, self._lower, self._upper)
+        """The answer from ``out = O (theta, w)`` (:func:`_output_map`): the prediction, the
+        next command ``clip(a_cmd + j[0] * period)`` to the boxes, ``j[0]``, the floor margin
+        over rows 1..Np."""
+        n_pred = self._n_pred
+        margin = float(_min(out[n_pred + 6 :]))
         return MpcOutput(
-            jerk_m_s3=jerks[0].copy(),
-            acceleration_m_s2=acc,
-            predicted=predicted,
+            jerk_m_s3=out[n_pred + 3 : n_pred + 6],
+            acceleration_m_s2=np.minimum(
+                np.maximum(out[n_pred : n_pred + 3], self._lower), self._upper
+            ),
+            predicted=out[:n_pred].reshape(self.params.horizon + 1, 3, 3),
             status=status,
             iterations=iterations,
             solve_us=solve_us,
-            floor_slack_m=float(max(0.0, -float(np.min(gap)))),
-            floor_margin_m=float(np.min(gap)),
+            floor_slack_m=max(0.0, -margin),
+            floor_margin_m=margin,
             fallback=fallback,
         )
 

@@ -5,8 +5,8 @@ checked too:
 
 - imports: no module of FORBIDDEN_MODULES (sockets, threads and processes, clocks, files and
   the OS, the network stacks, global randomness, logging) and, from the project, only
-  ``mission_service.core.*``, ``mission_service.types``, ``mission_service.errors`` and
-  ``mission_service.config`` (the validated value model; never ``mission_service.adapters``);
+  ``mission_service.core.*``, ``mission_service.types`` and ``mission_service.errors`` (never
+  ``mission_service.config`` or ``mission_service.adapters``: parameters come in as values);
   ``importlib`` / ``__import__`` are forbidden too, so the list cannot be dodged;
 - calls: no ``open``, ``print``, ``input``, ``eval``, ``exec``, ``breakpoint``, no numpy file
   I/O (``np.load``, ``np.save``...), no path I/O methods (``.read_text``, ``.write_bytes``...),
@@ -68,7 +68,6 @@ FORBIDDEN_MODULES = frozenset(
     }
 )
 ALLOWED_PROJECT = ("mission_service.core", "mission_service.types", "mission_service.errors")
-ALLOWED_PROJECT_EXACT = frozenset({"mission_service.config"})
 FORBIDDEN_CALLS = frozenset({"open", "print", "input", "eval", "exec", "breakpoint", "__import__"})
 NUMPY_FILE_IO = frozenset(
     {"load", "save", "savez", "savez_compressed", "savetxt", "loadtxt", "genfromtxt", "fromfile"}
@@ -104,9 +103,8 @@ def _import_allowed(name: str) -> bool:
     top = name.split(".")[0]
     if top in FORBIDDEN_MODULES:
         return False
-    return top != "mission_service" or (
-        name in ALLOWED_PROJECT_EXACT
-        or any(name == p or name.startswith(p + ".") for p in ALLOWED_PROJECT)
+    return top != "mission_service" or any(
+        name == p or name.startswith(p + ".") for p in ALLOWED_PROJECT
     )
 
 
@@ -161,6 +159,7 @@ def test_core_module_is_pure(module: Path) -> None:
         "from mission_service.adapters.frames import enu_to_ned",
         "from mission_service import adapters",
         "import mission_service.service",
+        "from mission_service.config import Config",
         "from pathlib import Path",
         "import importlib",
         "def f():\n    return open('x')",

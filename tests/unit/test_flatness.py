@@ -241,6 +241,52 @@ def test_non_finite_input_is_refused() -> None:
         attitude_rate_setpoint(PARAMS, np.zeros(3), np.zeros(3), math.inf, 0.0)
 
 
+def test_desired_attitude_is_the_heading_frame_of_the_thrust() -> None:
+    """Oracle: scipy's Rotation of ``q_d`` has z axis ``t / |t|`` (``t = a + g e_z``), x axis in
+    the vertical plane through ``x_c = (cos psi, sin psi, 0)`` pointing along it, z-y-x yaw psi."""
+    rng = np.random.default_rng(21)
+    for _ in range(300):
+        a = rng.uniform([-6.0, -6.0, -4.0], [6.0, 6.0, 6.0])
+        yaw = float(rng.uniform(-2.0 * math.pi, 2.0 * math.pi))
+        sp = attitude_rate_setpoint(PARAMS, a, rng.normal(0.0, 3.0, 3), yaw, 0.0)
+        assert not sp.thrust_saturated
+        assert sp.attitude_q[0] >= 0.0
+        U = _scipy(sp.attitude_q).as_matrix()
+        t = a + GRAVITY_M_S2 * E_Z
+        np.testing.assert_allclose(U[:, 2], t / np.linalg.norm(t), atol=1e-12)
+        x_c = np.array([math.cos(yaw), math.sin(yaw), 0.0])
+        y_c = np.array([-math.sin(yaw), math.cos(yaw), 0.0])
+        assert abs(U[:, 0] @ y_c) < 1e-12 and U[:, 0] @ x_c > 0.0
+        assert math.remainder(_scipy(sp.attitude_q).as_euler("ZYX")[0] - yaw, 2 * math.pi) == (
+            pytest.approx(0.0, abs=1e-12)
+        )
+
+
+def test_attitude_feedback_is_the_matrix_form() -> None:
+    """``omega = U^T U_d omega_ff + K e`` written with the vectorised helpers (checked against
+    scipy above) equals the conversion's own, for random measured attitudes."""
+    params = FlatnessParams(0.5, 5.0, 2 * GRAVITY_M_S2, omega_max_rad_s=1e6)
+    rng = np.random.default_rng(22)
+    for q_m in _random_quats(200, 23):
+        a, j = rng.uniform(-5.0, 5.0, 3), rng.normal(0.0, 5.0, 3)
+        yaw, yaw_rate = float(rng.uniform(-3.0, 3.0)), float(rng.normal())
+        ff = attitude_rate_setpoint(params, a, j, yaw, yaw_rate)
+        fb = attitude_rate_setpoint(params, a, j, yaw, yaw_rate, 3.0 * q_m)  # any norm
+        U, U_d = rot.quat_to_matrix(q_m), rot.quat_to_matrix(ff.attitude_q)
+        expected = U.T @ U_d @ ff.body_rates_rad_s + params.attitude_gain_1_s * rot.attitude_error(
+            q_m, ff.attitude_q
+        )
+        np.testing.assert_allclose(fb.body_rates_rad_s, expected, atol=1e-12)
+        np.testing.assert_array_equal(fb.attitude_q, ff.attitude_q)
+
+
+def test_zero_measured_quaternion_is_refused() -> None:
+    with pytest.raises(ValueError, match="quaternion"):
+        attitude_rate_setpoint(PARAMS, np.zeros(3), np.zeros(3), 0.0, 0.0, np.zeros(4))
+    with pytest.raises(ValueError, match="quaternion"):
+        attitude_rate_setpoint(PARAMS, np.zeros(3), np.zeros(3), 0.0, 0.0, np.ones(3))
+
+
 # --- rotation helpers against scipy --------------------------------------------------------------
 
 

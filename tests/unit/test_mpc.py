@@ -14,6 +14,7 @@ import mission_service.core.mpc as mpc_module
 from mission_service.config import Config
 from mission_service.core.estimator import DisturbanceObserver
 from mission_service.core.mpc import MpcInput, MpcParams, MpcTracker
+from mission_service.mission_setup import mpc_params
 from mission_service.types import GRAVITY_M_S2, FloatArray, ReferenceWindow
 
 NP = 5
@@ -305,10 +306,163 @@ def test_every_box_corner_respects_thrust_limit(hover: float, acc_max: float) ->
 
 
 def test_default_box_split_is_tight_and_equal() -> None:
-    params = MpcParams.from_config(Config())
+    params = mpc_params(Config())
     assert params.f_max_m_s2 == pytest.approx(2.0 * GRAVITY_M_S2)
     assert params.period_s == pytest.approx(0.02)
     assert params.acc_xy_max_m_s2 == pytest.approx(params.acc_z_max_m_s2)
     corner = np.array([params.acc_xy_max_m_s2] * 2 + [params.acc_z_max_m_s2 + GRAVITY_M_S2])
     assert np.linalg.norm(corner) == pytest.approx(params.f_max_m_s2)
     assert params.acc_z_min_m_s2 == pytest.approx(5.0 - GRAVITY_M_S2)
+
+
+# --- closed form, layouts, the QP handed to OSQP, the prediction --------------------------------
+
+EXACT = MpcParams(exact_unconstrained=True)
+
+
+@pytest.mark.parametrize(
+    "params",
+    [EXACT, MpcParams(layout="block", exact_unconstrained=True, eps_abs=1e-7, eps_rel=1e-7)],
+    ids=["per_axis-closed_form", "block-closed_form"],
+)
+def test_closed_form_steps_match_dense_scipy_solution(params: MpcParams) -> None:
+    """Same oracle as above; the cases alternate between a floor that binds (OSQP, warm-started
+    from the last closed-form solution) and one far below (closed form, iterations 0)."""
+    tracker = MpcTracker(params)
+    rng = np.random.default_rng(7)
+    closed_steps = 0
+    for case in range(8):
+        x0 = _random_state(rng, params)
+        win = _window(rng, x0, floor_offset=0.5 if case % 3 == 0 else -3.0)
+        out = tracker.step(MpcInput(x0[0], x0[1], x0[2]), win)
+        assert not out.fallback, out.status
+        closed_steps += out.iterations == 0
+        for axis in range(3):
+            expected = _reference_axis_solve(params, x0, win, axis)
+            # the closed form is exact: only the oracle's own tolerance remains
+            tol = 1e-6 if out.iterations == 0 else 1e-3
+            assert out.jerk_m_s3[axis] == pytest.approx(expected[0], abs=tol), (case, axis)
+    assert closed_steps >= 2
+
+
+def test_block_and_per_axis_layouts_agree() -> None:
+    """The one stacked problem and the three per-axis ones are the same QP: the same first jerks
+    to solver tolerance on random states (both checked against scipy above)."""
+    per_axis = MpcTracker(MpcParams(eps_abs=1e-8, eps_rel=1e-8, max_iter=100000))
+    block = MpcTracker(MpcParams(layout="block", eps_abs=1e-8, eps_rel=1e-8, max_iter=100000))
+    rng = np.random.default_rng(12)
+    for case in range(20):
+        x0 = _random_state(rng, per_axis.params)
+        win = _window(rng, x0, floor_offset=rng.uniform(-2.0, 2.0))
+        state = MpcInput(x0[0], x0[1], x0[2], rng.normal(0.0, 0.5, 3))
+        a, b = per_axis.step(state, win), block.step(state, win)
+        assert not (a.fallback or b.fallback)
+        np.testing.assert_allclose(a.jerk_m_s3, b.jerk_m_s3, atol=1e-4, err_msg=str(case))
+        np.testing.assert_allclose(a.predicted, b.predicted, atol=1e-4, err_msg=str(case))
+
+
+def _solve_dense_qp(
+    p_mat: FloatArray, q: FloatArray, c: FloatArray, lo: FloatArray, hi: FloatArray
+) -> FloatArray:
+    """``min 1/2 z^T P z + q^T z`` s.t. ``lo <= C z <= hi`` with scipy (interior point, barrier
+    driven to 1e-10; rows past 1e20 dropped)."""
+    keep_lo, keep_hi = lo > -1e20, hi < 1e20
+    res = scipy.optimize.minimize(
+        lambda z: 0.5 * z @ p_mat @ z + q @ z,
+        np.zeros(q.shape[0]),
+        jac=lambda z: p_mat @ z + q,
+        hess=lambda z: p_mat,
+        method="trust-constr",
+        constraints=[
+            scipy.optimize.LinearConstraint(c[keep_lo], lo[keep_lo], np.inf),
+            scipy.optimize.LinearConstraint(c[keep_hi], -np.inf, hi[keep_hi]),
+        ],
+        options={"gtol": 1e-12, "xtol": 1e-14, "barrier_tol": 1e-10, "maxiter": 20000},
+    )
+    assert res.status in (1, 2), res.message
+    return np.asarray(res.x)
+
+
+@pytest.mark.parametrize("layout", ["per_axis", "block"])
+def test_qp_data_is_the_documented_qp(layout: str) -> None:
+    """The problems ``qp_data`` hands to OSQP (what the benchmark's bare OSQP solves), solved
+    by scipy, give the first jerks of the QP written from the module doc."""
+    params = MpcParams(layout="block" if layout == "block" else "per_axis")
+    tracker = MpcTracker(params)
+    rng = np.random.default_rng(9)
+    for case in range(2 if layout == "per_axis" else 1):  # the block QP is slow for scipy
+        x0 = _random_state(rng, params)
+        win = _window(rng, x0, floor_offset=0.5 if case == 0 else -3.0)
+        problems = tracker.qp_data(MpcInput(x0[0], x0[1], x0[2]), win)
+        assert len(problems) == (3 if layout == "per_axis" else 1)
+        first = []
+        for qp in problems:
+            n_axes = 3 if layout == "block" else 1
+            z = _solve_dense_qp(qp.P, qp.q, qp.A, qp.lower, qp.upper)
+            first += [z[NP * i] * params.jerk_max_m_s3 for i in range(n_axes)]
+        for axis in range(3):
+            expected = _reference_axis_solve(params, x0, win, axis)
+            assert first[axis] == pytest.approx(expected[0], abs=1e-3), (case, axis)
+
+
+@pytest.mark.parametrize("params", [MpcParams(control_period_s=0.02), EXACT])
+def test_prediction_is_the_model_rollout(params: MpcParams) -> None:
+    """``predicted`` starts at the physical state (a = a_cmd + d), follows the test's own plant
+    with the jerks it implies, the first of which is ``jerk_m_s3``; the floor margin, slack and
+    next command follow from it."""
+    a_mat, b_vec = _step_matrices(params.dt_s)
+    tracker = MpcTracker(params)
+    rng = np.random.default_rng(4)
+    for case in range(10):
+        x0 = _random_state(rng, params)
+        d = rng.normal(0.0, 0.5, 3)
+        win = _window(rng, x0, floor_offset=rng.uniform(-3.0, 1.0))
+        pos = np.array([np.nan, 0.0, 0.0]) if case == 9 else x0[0]
+        out = tracker.step(MpcInput(pos, x0[1], x0[2], d), win)
+        assert out.fallback == (case == 9)
+        start = np.stack([np.nan_to_num(pos), x0[1], x0[2] + d])
+        np.testing.assert_allclose(out.predicted[0], start, atol=1e-12)
+        jerks = np.diff(out.predicted[:, 2, :], axis=0) / params.dt_s
+        np.testing.assert_allclose(jerks[0], out.jerk_m_s3, atol=1e-9)
+        for k in range(NP):
+            expected = a_mat @ out.predicted[k] + np.outer(b_vec, jerks[k])
+            np.testing.assert_allclose(out.predicted[k + 1], expected, atol=1e-9)
+        gap = out.predicted[1:, 0, 2] - win.floor_z_m[1:]
+        assert out.floor_margin_m == pytest.approx(gap.min(), abs=1e-9)
+        assert out.floor_slack_m == pytest.approx(max(0.0, -gap.min()), abs=1e-9)
+        acc = np.clip(
+            x0[2] + out.jerk_m_s3 * params.period_s, params.acc_lower_m_s2, params.acc_upper_m_s2
+        )
+        np.testing.assert_allclose(out.acceleration_m_s2, acc, atol=1e-12)
+
+
+def test_closed_form_leaves_binding_bounds_to_osqp() -> None:
+    """Far from every bound no OSQP iteration runs; a floor 50 m up, or an acceleration past its
+    box, binds and goes to OSQP (and is met or softened as without the closed form)."""
+    tracker = MpcTracker(EXACT)
+    z = np.zeros((NP + 1, 3))
+    low = ReferenceWindow(0.0, DT, z.copy(), z.copy(), z.copy(), np.full(NP + 1, -10.0))
+    high = ReferenceWindow(0.0, DT, z.copy(), z.copy(), z.copy(), np.full(NP + 1, 50.0))
+    rest = MpcInput(np.zeros(3), np.zeros(3), np.zeros(3))
+    free = tracker.step(rest, low)
+    assert free.iterations == 0 and free.status == "solved" and free.solve_us == 0.0
+    np.testing.assert_allclose(free.jerk_m_s3, 0.0, atol=1e-12)
+    climb = tracker.step(rest, high)
+    assert climb.iterations > 0 and not climb.fallback
+    assert climb.floor_slack_m > 40.0
+    assert climb.jerk_m_s3[2] == pytest.approx(EXACT.jerk_max_m_s3, abs=1e-3)
+    a0 = EXACT.acc_upper_m_s2 + 3.0 * EXACT.dt_s * EXACT.jerk_max_m_s3
+    braking = tracker.step(MpcInput(np.zeros(3), np.zeros(3), a0), low)
+    assert braking.iterations > 0
+    np.testing.assert_allclose(braking.jerk_m_s3, -EXACT.jerk_max_m_s3, atol=1e-3)
+
+
+def test_closed_form_refuses_non_finite_input() -> None:
+    tracker = MpcTracker(EXACT)
+    z = np.zeros((NP + 1, 3))
+    win = ReferenceWindow(0.0, DT, z.copy(), z.copy(), z.copy(), np.zeros(NP + 1))
+    win.acceleration_m_s2[3, 1] = np.inf
+    out = tracker.step(MpcInput(np.zeros(3), np.array([3.0, 0.0, -1.0]), np.zeros(3)), win)
+    assert out.fallback and out.status == "non-finite input"
+    with pytest.raises(ValueError, match="finite"):
+        tracker.qp_data(MpcInput(np.zeros(3), np.zeros(3), np.zeros(3)), win)
