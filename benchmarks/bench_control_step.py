@@ -7,17 +7,23 @@ over each control period); the measured attitude handed to the step is the one i
 (ideal attitude tracking), so the setpoint conversion runs its attitude feedback as in the
 daemon. Passes over the mission repeat until ``--steps`` steps are timed. Per pass, in order:
 
-* for each variant, ``mission`` (the parameters ``load_mission`` builds: the closed form when no
-  bound binds, OSQP otherwise) and ``osqp_every_step`` (the same with ``exact_unconstrained``
-  off): ``step_us``, the wall time of ``FlightController.step`` (``time.perf_counter``), and its
-  breakdown, the pass replayed through separate parts in the same order with the same inputs
-  (the replayed jerks equal the step's: ``replay_max_jerk_diff_m_s3``): ``window_us``
-  (``FlightController.window``, i.e. ``Trajectory.window``), ``observer_us``, ``mpc_us``
-  (``MpcTracker.step``), ``mpc_osqp_run_us`` (OSQP's ``run_time`` inside it), ``setpoint_us``;
-* ``bare_osqp_us``: the QPs the ``osqp_every_step`` variant solved, given to fresh
-  ``osqp.OSQP`` objects set up as the tracker's and called as an OSQP user does,
-  ``update(q=, l=, u=)`` then ``solve()``, warm-started along the pass (wall time;
-  ``bench_mpc.bare_osqp``); ``bare_osqp_run_us`` OSQP's ``run_time`` of those solves;
+* ``beside_bare.step_us``: a pass of the mission as configured (the parameters
+  ``load_mission`` builds: the closed form when no bound binds, OSQP otherwise) with the bare
+  OSQP solve of each step's QP run right after the step (below), so that load on the shared
+  machine hits both alike: the p99 goal is read from this pair;
+* for each variant, ``mission`` (as configured) and ``osqp_every_step`` (the same with
+  ``exact_unconstrained`` off), a clean pass (only the ideal model between steps: the medians
+  and the cvxpy ratio): ``step_us``, the wall time of ``FlightController.step``
+  (``time.perf_counter``), and its breakdown, the pass replayed through separate parts in the
+  same order with the same inputs (the replayed jerks equal the step's:
+  ``replay_max_jerk_diff_m_s3``): ``window_us`` (``FlightController.window``, i.e.
+  ``Trajectory.window``), ``observer_us``, ``mpc_us`` (``MpcTracker.step``),
+  ``mpc_osqp_run_us`` (OSQP's ``run_time`` inside it), ``setpoint_us``;
+* ``bare_osqp_us``: right after each step of the ``beside_bare`` pass, that step's QPs
+  (``MpcTracker.qp_data`` of a shadow tracker fed by a shadow observer: the same inputs, untimed)
+  given to ``osqp.OSQP`` objects set up as the tracker's and called as an OSQP user does,
+  ``update(q=, l=, u=)`` then ``solve()``, warm-started from step to step (wall time;
+  ``bench_mpc.BareOsqp``); ``bare_osqp_run_us`` is OSQP's ``run_time`` of those solves;
 * ``cvxpy_us``: ``bench_mpc.CvxpyMpc`` (one ``Problem`` with ``Parameter``s, DPP, OSQP,
   ``warm_start=True``, the tracker's tolerances) on the ``mission`` variant's steps, in order
   (all, or ``--cvxpy-steps`` consecutive ones in total); its first solve per pass (OSQP's setup)
@@ -26,10 +32,10 @@ daemon. Passes over the mission repeat until ``--steps`` steps are timed. Per pa
   in ``DIR`` (main's files: ``git archive main mission_service | tar -x -C DIR``), in a child
   process with ``DIR`` first on ``PYTHONPATH`` running this script with ``--step-only``.
 
-Goals (ratios within the run): ``step_us`` p99 <= 3 x ``bare_osqp_us`` p99, and the step >= 30 x
-faster than cvxpy (median ratio; the p99 ratio is reported too). The JSON's top-level
-``step_us``, ``osqp_us`` and ``speedup_vs_cvxpy_median`` (read by ``run_all.py``) are the
-``mission`` step, the bare OSQP and their ratio.
+Goals (ratios within the run): ``beside_bare.step_us`` p99 <= 3 x ``bare_osqp_us`` p99, and
+``mission.step_us`` >= 30 x faster than cvxpy (median ratio; the p99 ratio is reported too).
+The JSON's top-level ``step_us``, ``osqp_us`` and ``speedup_vs_cvxpy_median`` (read by
+``run_all.py``) are the ``beside_bare`` step, the bare OSQP and the ``mission`` median ratio.
 
 Usage: ``python benchmarks/bench_control_step.py [--out DIR] [--steps 3000] [--cvxpy-steps N]
 [--baseline-tree DIR]``.
@@ -40,6 +46,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import os
 import subprocess
 import sys
@@ -51,7 +58,7 @@ from typing import Any
 
 import numpy as np
 from _common import TimingStats, format_table, stats_ms, write_json
-from bench_mpc import bare_osqp, consecutive, cvxpy_run
+from bench_mpc import BareOsqp, consecutive, cvxpy_run
 
 from mission_service.config import load_config
 from mission_service.core.estimator import DisturbanceObserver
@@ -80,6 +87,30 @@ class StepSample:
     acceleration_cmd_m_s2: FloatArray
     jerk_m_s3: FloatArray
     step_us: float
+    bare_us: float = math.nan
+    bare_run_us: float = math.nan
+
+
+class BareBeside:
+    """The bare OSQP solve of each step's QP, run right after the step (so that load on the
+    machine hits both alike): a shadow observer reproduces the controller's disturbance
+    estimate from the same inputs, a shadow tracker gives the QPs (``qp_data``, untimed)."""
+
+    def __init__(self, setup: MissionSetup) -> None:
+        self.observer, self.tracker = DisturbanceObserver(), MpcTracker(setup.mpc)
+        self.params, self.period = setup.mpc, setup.mpc.period_s
+        self.bare: BareOsqp | None = None
+
+    def solve(
+        self, state: tuple[FloatArray, FloatArray, FloatArray], window: ReferenceWindow
+    ) -> tuple[float, float]:
+        """``state`` = (position, velocity, acceleration commanded last)."""
+        position, velocity, a_prev = state
+        d = self.observer.update(velocity, a_prev, self.period).disturbance_m_s2
+        problems = self.tracker.qp_data(MpcInput(position, velocity, a_prev, d), window)
+        if self.bare is None:
+            self.bare = BareOsqp(self.params, problems)
+        return self.bare.solve(problems)
 
 
 def mission(config: Path) -> tuple[MissionSetup, Trajectory]:
@@ -90,10 +121,14 @@ def mission(config: Path) -> tuple[MissionSetup, Trajectory]:
     return setup, trajectory
 
 
-def fly_pass(setup: MissionSetup, trajectory: Trajectory, max_steps: int) -> list[StepSample]:
-    """One closed-loop pass over the reference on the ideal model (fresh controller); only the
-    public ``FlightController`` API, so that it also runs on another tree's code."""
+def fly_pass(
+    setup: MissionSetup, trajectory: Trajectory, max_steps: int, bare: bool = False
+) -> list[StepSample]:
+    """One closed-loop pass over the reference on the ideal model (fresh controller), with the
+    bare OSQP solve of each step's QP beside it when ``bare``. Without it only the public
+    ``FlightController`` API is used, so that it also runs on another tree's code."""
     controller = setup.controller()
+    beside = BareBeside(setup) if bare else None
     period = setup.mpc.period_s
     vehicle = _IdealVehicle(trajectory.sample(trajectory.t0_s)[0], period)
     t, attitude = trajectory.t0_s, LEVEL_Q
@@ -104,7 +139,12 @@ def fly_pass(setup: MissionSetup, trajectory: Trajectory, max_steps: int) -> lis
         tic = time.perf_counter()
         cmd = controller.step(t, position, velocity, trajectory, attitude)
         step_us = (time.perf_counter() - tic) * 1e6
-        samples.append(StepSample(t, position, velocity, attitude, a_prev, cmd.jerk_m_s3, step_us))
+        bare_us = (math.nan, math.nan)
+        if beside is not None:
+            bare_us = beside.solve((position, velocity, a_prev), controller.window(trajectory, t))
+        samples.append(
+            StepSample(t, position, velocity, attitude, a_prev, cmd.jerk_m_s3, step_us, *bare_us)
+        )
         attitude = cmd.setpoint.attitude_q
         vehicle.apply(cmd, period)
         t += period
@@ -217,6 +257,10 @@ def run(args: argparse.Namespace) -> tuple[dict[str, list[float]], dict[str, Any
         skip = WARMUP_STEPS if passes == 0 else 0
         n_max = args.steps - len(samples["mission.step_us"]) + skip
         passes += 1
+        beside = fly_pass(setup, trajectory, n_max, bare=True)
+        samples["beside_bare.step_us"] += [s.step_us for s in beside[skip:]]
+        samples["bare_osqp_us"] += [s.bare_us for s in beside[skip:]]
+        samples["bare_osqp_run_us"] += [s.bare_run_us for s in beside[skip:]]
         for name, vsetup in setups.items():
             flown = fly_pass(vsetup, trajectory, n_max)
             replay = replay_parts(vsetup, trajectory, flown)
@@ -231,10 +275,6 @@ def run(args: argparse.Namespace) -> tuple[dict[str, list[float]], dict[str, Any
                 cvx_us, diffs = cvxpy_run(vsetup.mpc, replay.inputs, jerks, picks)
                 samples["cvxpy_us"] += cvx_us[1:]
                 cvx_diff += diffs
-        # the QPs OSQP solved on every step: those of the last variant
-        wall, run_us = bare_osqp(vsetup.mpc, replay.inputs)
-        samples["bare_osqp_us"] += wall[skip:]
-        samples["bare_osqp_run_us"] += run_us[skip:]
         if args.baseline_tree is not None:
             base_us, baseline_package = baseline_pass(
                 args.baseline_tree.resolve(), args.config.resolve(), len(flown) - skip
@@ -273,6 +313,7 @@ def main(argv: list[str] | None = None) -> int:
     bare, cvx = stats["bare_osqp_us"], stats["cvxpy_us"]
     labels = {
         "mission": "control step",
+        "beside_bare": "control step, bare OSQP beside",
         "osqp_every_step": "control step, OSQP every step",
         "baseline": f"control step, {args.baseline_tree}",
     }
@@ -286,19 +327,19 @@ def main(argv: list[str] | None = None) -> int:
         for name in labels
         if (st := stats.get(f"{name}.step_us")) is not None
     }
-    ours = ratios["mission"]
+    ours, beside = ratios["mission"], ratios["beside_bare"]
     payload: dict[str, Any] = {
         "config": str(args.config),
         "steps": stats["mission.step_us"].n,
         **info,
         **{name: s.as_dict() for name, s in stats.items()},
-        "step_us": stats["mission.step_us"].as_dict(),
+        "step_us": stats["beside_bare.step_us"].as_dict(),
         "osqp_us": bare.as_dict(),
         "speedup_vs_cvxpy_median": ours["speedup_vs_cvxpy_median"],
         "ratios": ratios,
         "goals": {"step_p99_over_bare_osqp_p99_max": 3.0, "speedup_vs_cvxpy_min": 30.0},
         "goals_met": {
-            "step_p99_le_3x_bare_osqp_p99": ours["p99_step_over_bare_osqp"] <= 3.0,
+            "step_p99_le_3x_bare_osqp_p99": beside["p99_step_over_bare_osqp"] <= 3.0,
             "ge_30x_faster_than_cvxpy_median": ours["speedup_vs_cvxpy_median"] >= 30.0,
         },
     }

@@ -28,7 +28,7 @@ import sys
 import time
 import warnings
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import osqp
@@ -43,6 +43,9 @@ from mission_service.core.mpc import (
     model_matrices,
 )
 from mission_service.types import FloatArray, ReferenceWindow
+
+if TYPE_CHECKING:  # not in older trees, whose step --baseline-tree times
+    from mission_service.core.mpc import QpData
 
 Steps = list[tuple[MpcInput, ReferenceWindow]]
 
@@ -84,41 +87,55 @@ def closed_loop(
     return step_us, osqp_us, inputs, outputs
 
 
-def bare_osqp(params: MpcParams, inputs: Steps) -> tuple[list[float], list[float]]:
-    """The QPs of ``inputs`` (``MpcTracker.qp_data``) solved in order by fresh ``osqp.OSQP``
-    objects with the tracker's matrices, settings and setup vectors (OSQP's scaling depends on
-    the setup's ``q``), through the public API: wall time (us) of ``update(q=, l=, u=)`` +
-    ``solve()`` over a step's problems, and OSQP's ``run_time`` (us) of those solves."""
-    qps = [MpcTracker(params).qp_data(state, window) for state, window in inputs]
-    solvers = []
-    for qp in qps[0]:
-        solver = osqp.OSQP()
-        n_var, n_con = qp.q.shape[0], qp.lower.shape[0]
-        solver.setup(
-            sp.triu(sp.csc_matrix(qp.P), format="csc"),
-            np.zeros(n_var),
-            sp.csc_matrix(qp.A),
-            np.full(n_con, -np.inf),
-            np.full(n_con, np.inf),
-            verbose=False,
-            eps_abs=params.eps_abs,
-            eps_rel=params.eps_rel,
-            max_iter=params.max_iter,
-            check_termination=params.check_termination,
-            polishing=params.polish,
-            rho=params.rho,
-            warm_starting=True,
-        )
-        solvers.append(solver)
-    wall, run = [], []
-    for step_qps in qps:
+class BareOsqp:
+    """OSQP objects set up as the tracker's (its matrices and settings, and its setup vectors:
+    OSQP's scaling depends on the setup's ``q``), called through OSQP's public API as an OSQP
+    user does: ``update(q=, l=, u=)`` then ``solve()``, warm-started from call to call."""
+
+    def __init__(self, params: MpcParams, problems: tuple[QpData, ...]) -> None:
+        self.solvers = []
+        for qp in problems:
+            solver = osqp.OSQP()
+            n_var, n_con = qp.q.shape[0], qp.lower.shape[0]
+            solver.setup(
+                sp.triu(sp.csc_matrix(qp.P), format="csc"),
+                np.zeros(n_var),
+                sp.csc_matrix(qp.A),
+                np.full(n_con, -np.inf),
+                np.full(n_con, np.inf),
+                verbose=False,
+                eps_abs=params.eps_abs,
+                eps_rel=params.eps_rel,
+                max_iter=params.max_iter,
+                check_termination=params.check_termination,
+                polishing=params.polish,
+                rho=params.rho,
+                warm_starting=True,
+            )
+            self.solvers.append(solver)
+
+    def solve(self, problems: tuple[QpData, ...]) -> tuple[float, float]:
+        """Wall time (us) of updating and solving a step's problems, and OSQP's ``run_time``
+        (us) of those solves."""
         run_s = 0.0
         tic = time.perf_counter()
-        for solver, qp in zip(solvers, step_qps, strict=True):
+        for solver, qp in zip(self.solvers, problems, strict=True):
             solver.update(q=qp.q, l=qp.lower, u=qp.upper)
             run_s += solver.solve(raise_error=False).info.run_time
-        wall.append((time.perf_counter() - tic) * 1e6)
-        run.append(run_s * 1e6)
+        return (time.perf_counter() - tic) * 1e6, run_s * 1e6
+
+
+def bare_osqp(params: MpcParams, inputs: Steps) -> tuple[list[float], list[float]]:
+    """The QPs of ``inputs`` (``MpcTracker.qp_data``) solved in order by :class:`BareOsqp`:
+    wall times (us) and OSQP run times (us) per step."""
+    tracker = MpcTracker(params)
+    qps = [tracker.qp_data(state, window) for state, window in inputs]
+    bare = BareOsqp(params, qps[0])
+    wall, run = [], []
+    for step_qps in qps:
+        w, r = bare.solve(step_qps)
+        wall.append(w)
+        run.append(r)
     return wall, run
 
 
