@@ -103,14 +103,7 @@ class BareOsqp:
                 sp.csc_matrix(qp.A),
                 np.full(n_con, -np.inf),
                 np.full(n_con, np.inf),
-                verbose=False,
-                eps_abs=params.eps_abs,
-                eps_rel=params.eps_rel,
-                max_iter=params.max_iter,
-                check_termination=params.check_termination,
-                polishing=params.polish,
-                rho=params.rho,
-                warm_starting=True,
+                **params.osqp_settings,
             )
             self.solvers.append(solver)
 

@@ -163,6 +163,20 @@ class MpcParams:
             raise ValueError("MpcParams weights must be >= 0")
 
     @property
+    def osqp_settings(self) -> dict[str, Any]:
+        """The keyword settings of ``osqp.OSQP.setup`` for the tracker's problems."""
+        return {
+            "verbose": False,
+            "eps_abs": self.eps_abs,
+            "eps_rel": self.eps_rel,
+            "max_iter": self.max_iter,
+            "check_termination": self.check_termination,
+            "polishing": self.polish,
+            "rho": self.rho,
+            "warm_starting": True,
+        }
+
+    @property
     def period_s(self) -> float:
         """The control period, resolved (``control_period_s`` or ``dt_s``)."""
         return self.dt_s if self.control_period_s is None else self.control_period_s
@@ -567,21 +581,13 @@ class MpcTracker:
         c_mat = scipy.linalg.block_diag(*[qp.C for qp in qps])[:, perm]
         n_rows = c_mat.shape[0]
         solver = osqp.OSQP()
-        pr = self.params
         solver.setup(
             sp.triu(sp.csc_matrix(p_mat), format="csc"),
             np.zeros(p_mat.shape[0]),
             sp.csc_matrix(c_mat),
             np.full(n_rows, -np.inf),
             np.full(n_rows, np.inf),
-            verbose=False,
-            eps_abs=pr.eps_abs,
-            eps_rel=pr.eps_rel,
-            max_iter=pr.max_iter,
-            check_termination=pr.check_termination,
-            polishing=pr.polish,
-            rho=pr.rho,
-            warm_starting=True,
+            **self.params.osqp_settings,
         )
         rows, q, lower, upper, w, residual = where
         y_closed = np.concatenate([qp.slack_dual() for qp in qps])
