@@ -7,9 +7,10 @@ variant (``per_axis``, ``block``, and each with ``exact_unconstrained``) and ste
 
 * ``step_us``: wall time of ``MpcTracker.step`` (``time.perf_counter``); ``osqp_run_us`` OSQP's
   own ``run_time`` inside it (0 on a closed-form step);
-* ``osqp_us``: the same steps' QPs (``MpcTracker.qp_data``) solved by fresh ``osqp.OSQP``
-  objects set up as the tracker's and called through OSQP's public API, ``update(q, l, u)`` +
-  ``solve()``, warm-started along the loop (wall time; :func:`bare_osqp`);
+* ``osqp_us``: right after each step, its QPs (``MpcTracker.qp_data`` of a shadow tracker,
+  untimed) solved by ``osqp.OSQP`` objects set up as the tracker's and called through OSQP's
+  public API, ``update(q, l, u)`` + ``solve()``, warm-started along the loop (wall time;
+  :class:`BareOsqp`);
 * ``cvxpy_us``: :class:`CvxpyMpc` (one ``Problem`` with ``Parameter``s, DPP, OSQP,
   ``warm_start=True``, the tracker's tolerances) on ``--cvxpy-steps`` consecutive steps of the
   ``per_axis`` loop (all by default), in order; its jerks are compared with the tracker's.
@@ -63,15 +64,18 @@ def circle(t: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
 
 def closed_loop(
     params: MpcParams, steps: int
-) -> tuple[list[float], list[float], Steps, list[MpcOutput]]:
-    """Run the loop; step wall times (us), OSQP run times (us), the inputs and the outputs."""
-    tracker = MpcTracker(params)
+) -> tuple[list[float], list[float], list[float], Steps, list[MpcOutput]]:
+    """Run the loop with the bare OSQP solve of each step's QPs right after the step (so that
+    load on the shared machine hits both alike); step wall times (us), OSQP run times inside the
+    step (us), bare OSQP wall times (us), the inputs and the outputs."""
+    tracker, shadow = MpcTracker(params), MpcTracker(params)
+    bare: BareOsqp | None = None
     tc, n = params.period_s, params.horizon
     a_mat, b_vec = model_matrices(tc)
     p0, v0, a0 = circle(np.zeros(()))
     x = np.stack([p0, v0, a0])
     floor = np.full(n + 1, -100.0)
-    step_us, osqp_us, inputs, outputs = [], [], [], []
+    step_us, osqp_us, bare_us, inputs, outputs = [], [], [], [], []
     for i in range(steps):
         t = i * tc
         rp, rv, ra = circle(np.asarray(t + params.dt_s * np.arange(n + 1), dtype=np.float64))
@@ -80,11 +84,14 @@ def closed_loop(
         t0 = time.perf_counter()
         out = tracker.step(state, window)
         step_us.append((time.perf_counter() - t0) * 1e6)
+        problems = shadow.qp_data(state, window)
+        bare = BareOsqp(params, problems) if bare is None else bare
+        bare_us.append(bare.solve(problems)[0])
         osqp_us.append(out.solve_us)
         inputs.append((state, window))
         outputs.append(out)
         x = a_mat @ x + np.outer(b_vec, out.jerk_m_s3)
-    return step_us, osqp_us, inputs, outputs
+    return step_us, osqp_us, bare_us, inputs, outputs
 
 
 class BareOsqp:
@@ -116,20 +123,6 @@ class BareOsqp:
             solver.update(q=qp.q, l=qp.lower, u=qp.upper)
             run_s += solver.solve(raise_error=False).info.run_time
         return (time.perf_counter() - tic) * 1e6, run_s * 1e6
-
-
-def bare_osqp(params: MpcParams, inputs: Steps) -> tuple[list[float], list[float]]:
-    """The QPs of ``inputs`` (``MpcTracker.qp_data``) solved in order by :class:`BareOsqp`:
-    wall times (us) and OSQP run times (us) per step."""
-    tracker = MpcTracker(params)
-    qps = [tracker.qp_data(state, window) for state, window in inputs]
-    bare = BareOsqp(params, qps[0])
-    wall, run = [], []
-    for step_qps in qps:
-        w, r = bare.solve(step_qps)
-        wall.append(w)
-        run.append(r)
-    return wall, run
 
 
 def consecutive(n_total: int, n_pick: int | None) -> range:
@@ -248,9 +241,8 @@ def main(argv: list[str] | None = None) -> int:
     payload: dict[str, Any] = {"steps": args.steps, "layouts": {}}
     loops = {}
     for name, params in variants.items():
-        step_us, run_us, inputs, outputs = closed_loop(params, args.steps)
+        step_us, run_us, bare_us, inputs, outputs = closed_loop(params, args.steps)
         loops[name] = (inputs, outputs)
-        bare_us, _ = bare_osqp(params, inputs)
         st, so, sr = stats_ms(step_us), stats_ms(bare_us), stats_ms(run_us)  # us: fields read as us
         iters = np.array([o.iterations for o in outputs])
         entry = {

@@ -130,13 +130,13 @@ def attitude_rate_setpoint(
     with it, the attitude feedback ``U^T U_d omega_ff + K_att e`` is applied. Raises
     ``ValueError`` for non-finite inputs.
 
-    Computed on Python floats (one call costs a few microseconds; numpy's per-call overhead on
-    3-vectors made it 130 us). The desired attitude is built from the construction rather than
-    from the matrix: ``U_d = R_z(psi) R_y(theta) R_x(phi)`` (its x axis lies in the vertical plane
-    through ``x_c``), with ``z' = R_z(-psi) z_b = (x_c . z_b, y_c . z_b, z_b . e_z)``,
-    ``sin phi = -z'_y``, ``cos phi = |y_c x z_b|``, ``(sin theta, cos theta) = (z'_x, z'_z) /
-    cos phi``, so ``q_d = +-q_z(psi) q_y(theta) q_x(phi)`` (sign for ``w >= 0``, as
-    :func:`~mission_service.core.rotations.matrix_to_quat`).
+    Computed on Python floats (10-15 us a call in the control loop on the benchmark machine,
+    against 130 us when written with numpy on 3-vectors). The desired attitude is built from
+    the construction rather than from the matrix: ``U_d = R_z(psi) R_y(theta) R_x(phi)`` (its x
+    axis lies in the vertical plane through ``x_c``), with ``z' = R_z(-psi) z_b = (x_c . z_b,
+    y_c . z_b, z_b . e_z)``, ``sin phi = -z'_y``, ``cos phi = |y_c x z_b|``, ``(sin theta,
+    cos theta) = (z'_x, z'_z) / cos phi``, so ``q_d = +-q_z(psi) q_y(theta) q_x(phi)`` (sign for
+    ``w >= 0``, as :func:`~mission_service.core.rotations.matrix_to_quat`).
     """
     if not (math.isfinite(yaw_rad) and math.isfinite(yaw_rate_rad_s)):
         raise ValueError(f"yaw and yaw rate must be finite, got {yaw_rad}, {yaw_rate_rad_s}")

@@ -66,12 +66,17 @@ random problems (tests) the per-axis jerks agree with a dense scipy solution to 
 (3e-4 measured); the block layout needs ``eps = 1e-7`` for that (its residuals are taken over
 all axes).
 
-Per step the work outside OSQP is two small matrix products (built once, below): ``q``, ``l``
-and ``u`` of every problem are affine in the step's inputs, so they are one product
-``y = M theta + c`` with ``theta = (p, v, a_cmd, d, p_ref, v_ref, a_ref, floor)`` (rows 0..Np,
-flattened; ``MpcTracker.theta``), ``c`` holding the constant rows and OSQP's infinity for the
-unbounded ones; and the prediction ``x[k] = Phi_k x0 + Gam_k j`` is one product with the stacked
-``Phi``, ``Gam``.
+Per step the work outside OSQP is one or two small matrix products (built once, see
+:class:`MpcTracker`): ``q``, ``l``, ``u`` of every problem, the prediction ``x[k] = Phi_k x0 +
+Gam_k j`` and the next command are affine in the step's inputs
+``theta = (p, v, a_cmd, d, p_ref, v_ref, a_ref, floor, 1)`` (rows 0..Np flattened;
+``MpcTracker.theta``) and in the solved jerks. With ``exact_unconstrained`` (what
+``mission_setup.load_mission`` sets) a problem whose unconstrained optimum with its slacks at 0
+meets every jerk, acceleration and floor row is not handed to OSQP: that point is its exact
+solution (KKT, :class:`MpcTracker`), cheaper and more accurate than the ADMM iterate; on the
+bundled mission 98.5 % of the steps are such (all three axes). Measured numbers:
+``benchmarks/bench_control_step.py`` and ``bench_mpc.py``.
+
 A ``solved inaccurate`` or ``maximum iterations reached`` iterate is used only if it violates
 no constraint row by more than ``violation_tol``; any other status, a non-finite input or an
 OSQP exception gives the braking fallback (``fallback=True``): the acceleration is driven toward
