@@ -71,7 +71,7 @@ class DisturbanceObserver:
     def update(
         self, velocity_m_s: FloatArray, commanded_acc_m_s2: FloatArray, dt_s: float
     ) -> DisturbanceEstimate:
-        """One predict-correct step (per axis, on Python floats: a few microseconds).
+        """One predict-correct step (per axis, on Python floats: about 10 us in the control loop).
 
         ``velocity_m_s`` is the velocity measured now, ``commanded_acc_m_s2`` the acceleration
         commanded over the last ``dt_s``. The first call (or a non-finite input, or dt <= 0)

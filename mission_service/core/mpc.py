@@ -74,7 +74,7 @@ Gam_k j`` and the next command are affine in the step's inputs
 ``mission_setup.load_mission`` sets) a problem whose unconstrained optimum with its slacks at 0
 meets every jerk, acceleration and floor row is not handed to OSQP: that point is its exact
 solution (KKT, :class:`MpcTracker`), cheaper and more accurate than the ADMM iterate; on the
-bundled mission 98.5 % of the steps are such (all three axes). Measured numbers:
+bundled mission 98 % of the steps are such (all three axes). Measured numbers:
 ``benchmarks/bench_control_step.py`` and ``bench_mpc.py``.
 
 A ``solved inaccurate`` or ``maximum iterations reached`` iterate is used only if it violates
