@@ -28,9 +28,10 @@ daemon. Passes over the mission repeat until ``--steps`` steps are timed. Per pa
   ``warm_start=True``, the tracker's tolerances) on the ``mission`` variant's steps, in order
   (all, or ``--cvxpy-steps`` consecutive ones in total); its first solve per pass (OSQP's setup)
   is left out; ``cvxpy_jerk_diff_m_s3`` its first jerks against the step's;
-* with ``--baseline-tree DIR``: ``baseline.step_us``, the same number of steps flown by the code
-  in ``DIR`` (main's files: ``git archive main mission_service | tar -x -C DIR``), in a child
-  process with ``DIR`` first on ``PYTHONPATH`` running this script with ``--step-only``.
+* with ``--baseline-tree DIR``: ``baseline.step_us`` and its replayed parts, the same number of
+  steps flown by the code in ``DIR`` (main's files: ``git archive main mission_service | tar -x
+  -C DIR``), in a child process with ``DIR`` first on ``PYTHONPATH`` running this script with
+  ``--step-only`` (public API only).
 
 Goals (ratios within the run): ``beside_bare.step_us`` p99 <= 3 x ``bare_osqp_us`` p99, and
 ``mission.step_us`` >= 30 x faster than cvxpy (median ratio; the p99 ratio is reported too).
@@ -198,27 +199,33 @@ def replay_parts(setup: MissionSetup, trajectory: Trajectory, samples: list[Step
     return out
 
 
-def baseline_pass(tree: Path, config: Path, steps: int) -> tuple[list[float], str]:
-    """``steps`` step times (us) of the code in ``tree``, flown in a child process."""
+def baseline_pass(tree: Path, config: Path, steps: int) -> tuple[dict[str, list[float]], str]:
+    """``steps`` step times (us) of the code in ``tree`` and its replayed parts (``PARTS``),
+    flown in a child process; and the child's package path."""
     env = {**os.environ, "PYTHONPATH": str(tree)}
     cmd = [sys.executable, __file__, "--step-only", "--steps", str(steps), "--config", str(config)]
     out = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True, cwd=tree)
     result = json.loads(out.stdout.strip().splitlines()[-1])
-    return [float(v) for v in result["step_us"]], str(result["package"])
+    package = str(result.pop("package"))
+    return {name: [float(v) for v in values] for name, values in result.items()}, package
 
 
 def step_only(config: Path, steps: int) -> int:
-    """Child mode: fly ``steps`` timed steps, print ``{"step_us": [...], "package": path}``."""
+    """Child mode: fly ``steps`` timed steps and replay their parts; print one JSON line with
+    ``step_us``, the ``PARTS`` and ``package`` (the path of the code that ran)."""
     import mission_service
 
     setup, trajectory = mission(config)
-    timed: list[float] = []
+    timed: dict[str, list[float]] = defaultdict(list)
     skip = WARMUP_STEPS
-    while len(timed) < steps:
-        kept = fly_pass(setup, trajectory, steps - len(timed) + skip)[skip:]
-        timed += [s.step_us for s in kept]
+    while len(timed["step_us"]) < steps:
+        flown = fly_pass(setup, trajectory, steps - len(timed["step_us"]) + skip)
+        replay = replay_parts(setup, trajectory, flown)
+        timed["step_us"] += [s.step_us for s in flown[skip:]]
+        for part in PARTS:
+            timed[part] += getattr(replay, part)[skip:]
         skip = 0
-    print(json.dumps({"step_us": timed, "package": mission_service.__file__}))
+    print(json.dumps({**timed, "package": mission_service.__file__}))
     return 0
 
 
@@ -276,10 +283,11 @@ def run(args: argparse.Namespace) -> tuple[dict[str, list[float]], dict[str, Any
                 samples["cvxpy_us"] += cvx_us[1:]
                 cvx_diff += diffs
         if args.baseline_tree is not None:
-            base_us, baseline_package = baseline_pass(
+            base, baseline_package = baseline_pass(
                 args.baseline_tree.resolve(), args.config.resolve(), len(flown) - skip
             )
-            samples["baseline.step_us"] += base_us
+            for key, values in base.items():
+                samples[f"baseline.{key}"] += values
     info: dict[str, Any] = {
         "rate_hz": setup.cfg.mpc.rate_hz,
         "mpc": {"layout": setup.mpc.layout, "exact_unconstrained": setup.mpc.exact_unconstrained},
