@@ -68,7 +68,7 @@ from mission_service.core.mpc import MpcInput, MpcTracker
 from mission_service.core.reference import Trajectory
 from mission_service.core.route import RoutePlanner
 from mission_service.mission_setup import MissionSetup, load_mission
-from mission_service.simulate import _IdealVehicle
+from mission_service.simulate import IdealVehicle
 from mission_service.types import FloatArray, ReferenceWindow
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "default.toml"
@@ -118,7 +118,10 @@ def mission(config: Path) -> tuple[MissionSetup, Trajectory]:
     """The bundled mission's setup and reference, built as ``simulate`` does."""
     setup = load_mission(load_config(config))
     route = RoutePlanner(setup.terrain, setup.route)
-    trajectory = route.trajectory(route.plan(setup.cfg.mission.start, setup.cfg.mission.goal))
+    goal = setup.cfg.mission.goal
+    if goal is None:
+        raise SystemExit(f"{config}: the benchmark needs a configured goal")
+    trajectory = route.trajectory(route.plan(setup.cfg.mission.start, goal))
     return setup, trajectory
 
 
@@ -131,7 +134,7 @@ def fly_pass(
     controller = setup.controller()
     beside = BareBeside(setup) if bare else None
     period = setup.mpc.period_s
-    vehicle = _IdealVehicle(trajectory.sample(trajectory.t0_s)[0], period)
+    vehicle = IdealVehicle(trajectory.sample(trajectory.t0_s)[0], period)
     t, attitude = trajectory.t0_s, LEVEL_Q
     samples: list[StepSample] = []
     while t <= trajectory.t_end_s + setup.cfg.mission.hold_s and len(samples) < max_steps:
@@ -147,7 +150,7 @@ def fly_pass(
             StepSample(t, position, velocity, attitude, a_prev, cmd.jerk_m_s3, step_us, *bare_us)
         )
         attitude = cmd.setpoint.attitude_q
-        vehicle.apply(cmd, period)
+        vehicle.apply(cmd.jerk_m_s3)
         t += period
     return samples
 

@@ -8,24 +8,34 @@ Relative paths resolve against the folder of the config file.
 
 from __future__ import annotations
 
-import math
 import os
 import tomllib
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Discriminator,
+    Field,
+    Tag,
+    ValidationError,
+    model_validator,
+)
 
 from mission_service.errors import InputError
 from mission_service.text_files import read_text
-from mission_service.types import GRAVITY_M_S2
+from mission_service.types import DEFAULT_MAX_CELLS, GRAVITY_M_S2
 
 ENV_PREFIX = "MISSION_"
 
+MAX_CONFIG_BYTES = 1 << 20
+"""A config file larger than this (1 MiB) is refused before it is parsed."""
+
 
 class _Section(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True, strict=False)
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=False, allow_inf_nan=False)
 
 
 class VehicleConfig(_Section):
@@ -36,15 +46,55 @@ class VehicleConfig(_Section):
     """Normalised thrust (0..1) that holds the vehicle in hover."""
 
 
+class GeoPoint(_Section):
+    """A WGS84 position in a config: ``{lat = .., lon = ..}`` in degrees."""
+
+    lat: float = Field(ge=-90.0, le=90.0)
+    lon: float = Field(ge=-180.0, le=180.0)
+
+
+def _position_kind(value: Any) -> str:
+    return "lat_lon" if isinstance(value, dict | GeoPoint) else "xy"
+
+
+WorldOrGeo = Annotated[
+    Annotated[GeoPoint, Tag("lat_lon")] | Annotated[tuple[float, float], Tag("xy")],
+    Discriminator(_position_kind),
+]
+"""A horizontal position as written: world ``[x, y]`` metres or ``{lat, lon}`` degrees."""
+
+
+def _world_xy(value: WorldOrGeo, name: str) -> tuple[float, float]:
+    if isinstance(value, GeoPoint):
+        raise InputError(
+            f"mission.{name} is given as lat/lon: read it from mission_setup.load_mission(cfg)"
+        )
+    return value
+
+
 class MissionConfig(_Section):
-    """``[mission]``: where to fly and how."""
+    """``[mission]``: where to fly and how.
+
+    ``start``, ``goal`` and ``home`` are written as world ``[x, y]`` or as ``{lat, lon}``
+    (``*_given`` hold them as written); :func:`mission_setup.load_mission` resolves lat/lon to
+    world metres, and the properties ``start``, ``goal``, ``home`` and ``home_xy`` give world
+    ``(x, y)`` tuples from then on.
+    """
+
+    model_config = ConfigDict(serialize_by_alias=True)
 
     terrain: Path | None = None
     obstacles: Path | None = None
-    start: tuple[float, float] = (5.0, 5.0)
-    goal: tuple[float, float] = (45.0, 45.0)
-    home: tuple[float, float] | None = None
-    """World (x, y) of the autopilot's local origin; default: the start."""
+    origin: GeoPoint | None = None
+    """Georeferences a terrain without a CRS (the centre of its south-west cell), or moves the
+    world origin of one with a CRS."""
+    max_cells: int = Field(default=DEFAULT_MAX_CELLS, ge=4, le=1 << 30)
+    """The largest terrain loaded, in cells (checked from the file's header)."""
+    start_given: WorldOrGeo = Field(default=(5.0, 5.0), alias="start")
+    goal_given: WorldOrGeo | None = Field(default=(45.0, 45.0), alias="goal")
+    """Flown at start-up (mission id ``startup``); None: the service waits for commands."""
+    home_given: WorldOrGeo | None = Field(default=None, alias="home")
+    """The autopilot's local origin; default: the start."""
     alpha: float = Field(default=2.0, ge=0.0)
     speed_m_s: float = Field(default=2.0, gt=0.0, le=15.0)
     clearance_m: float = Field(default=2.0, ge=0.0)
@@ -53,11 +103,30 @@ class MissionConfig(_Section):
     """Fixed yaw (ENU, degrees from east, counter-clockwise); default keeps the take-off heading."""
     hold_s: float = Field(default=2.0, ge=0.0)
     """How long to hover at the goal before landing."""
+    plan_timeout_s: float = Field(default=2.0, gt=0.0, le=600.0)
+    """A plan request unanswered this long (or five recent plan times, if longer) holds the
+    vehicle and restarts the planner worker."""
+
+    @property
+    def start(self) -> tuple[float, float]:
+        """World (x, y) of the start."""
+        return _world_xy(self.start_given, "start")
+
+    @property
+    def goal(self) -> tuple[float, float] | None:
+        """World (x, y) of the goal (None: no mission at start-up)."""
+        return None if self.goal_given is None else _world_xy(self.goal_given, "goal")
+
+    @property
+    def home(self) -> tuple[float, float] | None:
+        """World (x, y) of the autopilot's local origin as configured (None: the start)."""
+        return None if self.home_given is None else _world_xy(self.home_given, "home")
 
     @property
     def home_xy(self) -> tuple[float, float]:
         """The world point of the autopilot's local origin."""
-        return self.home if self.home is not None else self.start
+        home = self.home
+        return home if home is not None else self.start
 
 
 class MpcConfig(_Section):
@@ -98,6 +167,8 @@ class MavlinkConfig(_Section):
     """... or the name of an environment variable holding the 64 hex digits."""
     require_signing: bool = False
     """Drop (and count) every unsigned or wrongly signed incoming message."""
+    strict_key_permissions: bool = False
+    """Refuse a signing key file its group or others may read or write (default: a warning)."""
 
 
 class ZenohConfig(_Section):
@@ -106,7 +177,10 @@ class ZenohConfig(_Section):
     mode: Literal["peer", "client"] = "peer"
     listen: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
     connect: tuple[str, ...] = ()
-    prefix: str = Field(default="fleet", pattern=r"^[A-Za-z0-9_.\-/]{1,128}$")
+    prefix: str = Field(
+        default="fleet", max_length=128, pattern=r"^[A-Za-z0-9_.\-]+(/[A-Za-z0-9_.\-]+)*$"
+    )
+    """Chunks of letters, digits, ``_``, ``.``, ``-`` joined by ``/`` (no empty chunk)."""
     max_radius_m: float = Field(default=100.0, gt=0.0)
     allow_non_loopback: bool = False
     """Listening beyond 127.0.0.1 must be asked for explicitly (Zenoh's default is everywhere)."""
@@ -114,8 +188,18 @@ class ZenohConfig(_Section):
     """A full Zenoh JSON5 config (TLS, user/password, access control) used instead of the
     fields above; the loopback rule still applies to its listen endpoints."""
     threat_hmac_key_file: Path | None = None
-    """Threat reports must carry a valid HMAC-SHA256 (hex, field ``hmac``) under this key."""
+    """Threat reports and removals must be signed with this key (core.signed; hex or raw)."""
     threat_hmac_key_env: str | None = None
+    command_hmac_key_file: Path | None = None
+    """Operator commands must be signed with this key (the same scheme)."""
+    command_hmac_key_env: str | None = None
+    strict_key_permissions: bool = False
+    """Refuse an HMAC key file its group or others may read or write (default: a warning)."""
+    sender: str | None = Field(default=None, pattern=r"^[A-Za-z0-9_.@\-]{1,64}$")
+    """The ``sender`` this host signs as (``threat``, ``command``); default ``user@host``."""
+    seq_file: Path | None = None
+    """Where the signer's last ``seq`` is kept; default ``$XDG_STATE_HOME/mission-service/seq``
+    (or ``~/.local/state/mission-service/seq``)."""
 
 
 class Config(_Section):
@@ -144,9 +228,17 @@ class Config(_Section):
         return GRAVITY_M_S2 / self.vehicle.hover_thrust
 
 
+def _first_line(err: BaseException) -> str:
+    return (str(err).splitlines() or [type(err).__name__])[0][:200]
+
+
+_POSITION_TAGS = frozenset({"xy", "lat_lon"})
+"""The discriminator tags of a position (not part of the field's name in an error)."""
+
+
 def _format_error(err: ValidationError, source: str) -> str:
     first = err.errors()[0]
-    loc = ".".join(str(p) for p in first["loc"]) or "(top level)"
+    loc = ".".join(str(p) for p in first["loc"] if p not in _POSITION_TAGS) or "(top level)"
     msg = first["msg"]
     if first["type"] == "extra_forbidden":
         msg = "unknown key"
@@ -162,7 +254,7 @@ def _apply_env(data: dict[str, Any], environ: Mapping[str, str]) -> dict[str, An
         section, key = section.lower(), key.lower()
         try:
             value: Any = tomllib.loads(f"v = {raw}")["v"]
-        except tomllib.TOMLDecodeError:
+        except (ValueError, RecursionError):
             value = raw
         target = out.setdefault(section, {})
         if not isinstance(target, dict):
@@ -174,7 +266,7 @@ def _apply_env(data: dict[str, Any], environ: Mapping[str, str]) -> dict[str, An
 _PATH_KEYS = {
     "mission": ("terrain", "obstacles"),
     "mavlink": ("signing_key_file",),
-    "zenoh": ("config_file", "threat_hmac_key_file"),
+    "zenoh": ("config_file", "threat_hmac_key_file", "command_hmac_key_file", "seq_file"),
 }
 
 
@@ -185,6 +277,8 @@ def _resolve_paths(data: dict[str, Any], base: Path) -> dict[str, Any]:
             continue
         for key in keys:
             value = table.get(key)
+            if isinstance(value, str) and "\0" in value:
+                raise InputError(f"{section}.{key}: a path cannot hold a NUL character")
             if isinstance(value, str) and value and not Path(value).is_absolute():
                 table[key] = str((base / value).resolve())
     return data
@@ -202,22 +296,22 @@ def config_from_mapping(
     if base_dir is not None:
         merged = _resolve_paths(merged, base_dir)
     try:
-        cfg = Config.model_validate(merged)
+        return Config.model_validate(merged)
     except ValidationError as err:
         raise InputError(_format_error(err, source)) from None
-    for name, value in (("mission.start", cfg.mission.start), ("mission.goal", cfg.mission.goal)):
-        if not all(math.isfinite(v) for v in value):
-            raise InputError(f"{source}: {name}: must be finite")
-    return cfg
 
 
 def load_config(path: Path, environ: Mapping[str, str] | None = None) -> Config:
-    """Read, override from the environment (default ``os.environ``) and validate a TOML file."""
-    text = read_text(path, "config")
+    """Read, override from the environment (default ``os.environ``) and validate a TOML file.
+
+    At most :data:`MAX_CONFIG_BYTES`; nesting deeper than the parser's recursion limit and
+    integers of more digits than Python converts are "not valid TOML" (InputError).
+    """
+    text = read_text(path, "config", max_bytes=MAX_CONFIG_BYTES)
     try:
         data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as err:
-        raise InputError(f"{path}: not valid TOML: {err}") from None
+    except (ValueError, RecursionError) as err:  # TOMLDecodeError is a ValueError
+        raise InputError(f"{path}: not valid TOML: {_first_line(err)}") from None
     return config_from_mapping(
         data,
         base_dir=path.resolve().parent,

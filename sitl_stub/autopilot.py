@@ -289,6 +289,13 @@ DEFAULT_STREAMS_S: Mapping[int, float] = {
 }
 """Default telemetry: HEARTBEAT, SYS_STATUS 1 Hz; position 30 Hz, attitude 50 Hz, target 20 Hz."""
 
+GLOBAL_STREAMS_S: Mapping[int, float] = {
+    mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 0.1,
+    mavlink.MAVLINK_MSG_ID_HOME_POSITION: 1.0,
+    mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN: 1.0,
+}
+"""With a global origin: GLOBAL_POSITION_INT 10 Hz, HOME_POSITION and GPS_GLOBAL_ORIGIN 1 Hz."""
+
 
 @dataclass
 class _Param:
@@ -396,6 +403,22 @@ class Autopilot:
             return self._refused
         self._enter(mode)
         return int(mavlink.MAV_RESULT_ACCEPTED)
+
+    def command_long(self, t_s: float, command: int, params: tuple[float, ...]) -> int | None:
+        """A COMMAND_LONG the autopilot itself obeys (arm, mode, land); its MAV_RESULT, or None
+        for a command that is not the autopilot's (the link answers those)."""
+        p = tuple(params) + (0.0,) * (7 - len(params))
+        if command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
+            return self.arm(t_s, p[0] >= 0.5, round(p[1]) == FORCE_MAGIC)
+        if command == mavlink.MAV_CMD_DO_SET_MODE:
+            if self.config.flavour is Flavour.PX4:
+                custom = px4_custom_mode(int(p[1]) & 0xFF, int(p[2]) & 0xFF)
+            else:
+                custom = int(p[1])
+            return self.set_mode(t_s, int(p[0]), custom)
+        if command == mavlink.MAV_CMD_NAV_LAND:
+            return self.land()
+        return None
 
     def land(self) -> int:
         """MAV_CMD_NAV_LAND: switch to the land mode (land in place)."""
