@@ -149,6 +149,8 @@ def load_terrain(
 
 
 def _check_cells(shape: tuple[int, ...], max_cells: int, what: str) -> None:
+    if any(n < 0 for n in shape):
+        raise InputError(f"{what} has a negative dimension {shape}")
     cells = math.prod(shape)
     if cells > max_cells:
         dims = " x ".join(str(n) for n in shape)

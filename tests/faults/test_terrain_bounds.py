@@ -433,3 +433,18 @@ def test_config_max_cells_reaches_the_loader(tmp_path: Path) -> None:
     assert load_mission(config_from_mapping({"mission": mission})).terrain.nx == 20
     with pytest.raises(InputError, match="max_cells"):
         config_from_mapping({"mission": {**mission, "max_cells": 3}})
+
+
+@pytest.mark.parametrize("shape", [(0, -1), (-1, 4), (3, -2)])
+def test_a_negative_dimension_in_a_npy_header_is_an_input_error(
+    tmp_path: Path, shape: tuple[int, int]
+) -> None:
+    """Found by the fuzz test: ``(0, -1)`` has 0 cells, passed the cap, then failed to reshape."""
+    buf = io.BytesIO()
+    np.lib.format.write_array_header_1_0(
+        buf, {"descr": "<f8", "fortran_order": False, "shape": shape}
+    )
+    path = tmp_path / "neg.npy"
+    path.write_bytes(buf.getvalue())
+    with pytest.raises(InputError, match="negative dimension"):
+        load_terrain(path)
