@@ -43,7 +43,11 @@ class VehicleConfig(_Section):
 
     id: str = Field(default="uav1", pattern=r"^[A-Za-z0-9_.-]{1,64}$")
     hover_thrust: float = Field(default=0.5, gt=0.0, lt=1.0)
-    """Normalised thrust (0..1) that holds the vehicle in hover."""
+    """Normalised thrust (0..1) that holds the vehicle in hover: the fallback when the autopilot
+    does not answer MPC_THR_HOVER / MOT_THST_HOVER, or the value used with
+    ``hover_thrust_source = "config"``."""
+    hover_thrust_source: Literal["autopilot", "config"] = "autopilot"
+    """Where the hover thrust comes from: the autopilot's parameter (default) or ``hover_thrust``."""
 
 
 class GeoPoint(_Section):
@@ -103,6 +107,9 @@ class MissionConfig(_Section):
     """Fixed yaw (ENU, degrees from east, counter-clockwise); default keeps the take-off heading."""
     hold_s: float = Field(default=2.0, ge=0.0)
     """How long to hover at the goal before landing."""
+    land_timeout_s: float = Field(default=30.0, gt=0.0, le=600.0)
+    """A landing not ended (on the ground and disarmed) this long after it began is handed to the
+    autopilot's own land mode (MAV_CMD_NAV_LAND)."""
     plan_timeout_s: float = Field(default=2.0, gt=0.0, le=600.0)
     """A plan request unanswered this long (or five recent plan times, if longer) holds the
     vehicle and restarts the planner worker."""
@@ -152,7 +159,9 @@ class MavlinkConfig(_Section):
     url: str = "udpin:127.0.0.1:14540"
     system_id: int = Field(default=1, ge=1, le=255)
     component_id: int = Field(default=191, ge=1, le=255)
-    autopilot: Literal["px4", "ardupilot"] = "px4"
+    autopilot: Literal["auto", "px4", "ardupilot"] = "auto"
+    """``auto``: from the HEARTBEAT's ``autopilot`` (MAV_AUTOPILOT_PX4, _ARDUPILOTMEGA); a flavour
+    named here that contradicts the heartbeat is refused (exit 2) before any command."""
     connect_timeout_s: float = Field(default=30.0, gt=0.0)
     state_timeout_s: float = Field(default=0.3, gt=0.0)
     """A telemetry gap shorter than this is bridged on the model's prediction."""

@@ -77,7 +77,7 @@ def stub_command(
         "--home",
         f"{hx},{hy}",
         "--autopilot",
-        cfg.mavlink.autopilot,
+        "ardupilot" if cfg.mavlink.autopilot == "ardupilot" else "px4",
         "--hover-thrust",
         str(cfg.vehicle.hover_thrust),
         *extra_args,

@@ -93,6 +93,7 @@ class MissionSetup:
             resume_after_link_loss=mav.resume_after_link_loss,
             connect_timeout_s=mav.connect_timeout_s,
             plan_timeout_s=m.plan_timeout_s,
+            land_timeout_s=m.land_timeout_s,
             influence_m=self.route.limits.tracking_bound_m + 2.0 * cells,
             flavour=mav.autopilot,
         )
@@ -104,6 +105,18 @@ class MissionSetup:
             self.terrain,
             self.controller() if controller is None else controller,
         )
+
+    def with_autopilot(self, flavour: str, hover_thrust: float) -> MissionSetup:
+        """The same mission for the autopilot found on the link: its flavour and the hover
+        thrust it reports (which sets ``f_max`` when the config leaves it to the default, and so
+        the MPC's boxes and the reference's limits)."""
+        cfg = self.cfg.model_copy(
+            update={
+                "vehicle": self.cfg.vehicle.model_copy(update={"hover_thrust": hover_thrust}),
+                "mavlink": self.cfg.mavlink.model_copy(update={"autopilot": flavour}),
+            }
+        )
+        return _assemble(cfg, self.terrain, self.blocks)
 
     def controller(self) -> FlightController:
         """A fresh controller (MPC set up once, here)."""
@@ -179,6 +192,12 @@ def load_mission(cfg: Config) -> MissionSetup:
                 f"mission.{name}: ({x}, {y}) is outside the terrain "
                 f"[{xmin}, {xmax}] x [{ymin}, {ymax}]"
             )
+    return _assemble(cfg, terrain, blocks)
+
+
+def _assemble(cfg: Config, terrain: Terrain, blocks: tuple[Block, ...]) -> MissionSetup:
+    """The MPC, flatness and route parameters of a (resolved) config."""
+    m = cfg.mission
     mpc = mpc_params(cfg)
     flatness = FlatnessParams(
         hover_thrust=cfg.vehicle.hover_thrust,

@@ -88,7 +88,34 @@ EXIT_INPUT = 2
 EXIT_MISSION_ENDED = 3
 STARTUP_MISSION_ID = "startup"
 STARTUP_COMMAND_ID = 1
-TELEMETRY_RATE_HZ = 50.0
+STREAMS_HZ = {
+    mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 50.0,
+    mavlink2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 50.0,
+    mavlink2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 5.0,
+}
+"""The telemetry the director needs, asked for with MAV_CMD_SET_MESSAGE_INTERVAL (restored on
+exit)."""
+HOVER_PARAMS = {"px4": "MPC_THR_HOVER", "ardupilot": "MOT_THST_HOVER"}
+STATUSTEXT_SEVERITY = {
+    "mission_accepted": mavlink2.MAV_SEVERITY_INFO,
+    "mission_started": mavlink2.MAV_SEVERITY_INFO,
+    "mission_completed": mavlink2.MAV_SEVERITY_INFO,
+    "replanned": mavlink2.MAV_SEVERITY_INFO,
+    "command_refused": mavlink2.MAV_SEVERITY_NOTICE,
+    "no_path": mavlink2.MAV_SEVERITY_WARNING,
+    "evaded": mavlink2.MAV_SEVERITY_WARNING,
+    "braking": mavlink2.MAV_SEVERITY_WARNING,
+    "hover_thrust_fallback": mavlink2.MAV_SEVERITY_WARNING,
+    "land_handover": mavlink2.MAV_SEVERITY_WARNING,
+    "planner_timeout": mavlink2.MAV_SEVERITY_ERROR,
+    "planner_died": mavlink2.MAV_SEVERITY_ERROR,
+    "mission_ended": mavlink2.MAV_SEVERITY_CRITICAL,
+    "link_lost": mavlink2.MAV_SEVERITY_CRITICAL,
+    "mode_changed": mavlink2.MAV_SEVERITY_CRITICAL,
+    "autopilot_reboot": mavlink2.MAV_SEVERITY_CRITICAL,
+    "disarmed_in_flight": mavlink2.MAV_SEVERITY_CRITICAL,
+}
+"""Which events go to the ground station as STATUSTEXT, and how loud."""
 PARAM_TIMEOUT_S = 1.0
 GUID_OPTIONS_THRUST_BIT = 8
 """ArduPilot GUID_OPTIONS bit 3: SET_ATTITUDE_TARGET ``thrust`` is thrust, not a climb rate."""
@@ -332,6 +359,10 @@ class MissionService:
         """Operator commands handed to the director, by command id, with their deadlines."""
         self._next_command_id = STARTUP_COMMAND_ID + 1
         self._missions_made = 0
+        self._intervals: dict[int, float | None] = {}
+        """The streams start-up changed, with their intervals before (None: unknown)."""
+        self._guid_options: float | None = None
+        """ArduPilot's GUID_OPTIONS before start-up set bit 3 (None: not changed)."""
 
     # -- helpers --------------------------------------------------------------------------------
     def now(self) -> float:
@@ -367,6 +398,9 @@ class MissionService:
             self.clock.sleep(0.02)
 
     def _start_link(self) -> AutopilotLink:
+        """Connect, find out who the autopilot is (flavour, hover thrust), ask for the streams
+        the director needs, and (ArduPilot) the thrust option; every change remembered so that
+        :meth:`_restore` puts it back on exit."""
         m = self.cfg.mavlink
         link = AutopilotLink(UdpMavlink.from_config(m), m.system_id, self.clock.monotonic)
         link.start()
@@ -377,26 +411,46 @@ class MissionService:
             lambda: link.snapshot().heartbeat_rx_s > -math.inf,
             m.connect_timeout_s,
         )
-        interval_us = 1e6 / TELEMETRY_RATE_HZ
-        for msg_id in (
-            mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
-            mavlink2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
-        ):
+        flavour = flavour_of(m.autopilot, link.snapshot().autopilot_type)
+        hover = self._hover_thrust(link, flavour)
+        self.setup = self.setup.with_autopilot(flavour, hover)
+        self.cfg = self.setup.cfg
+        for msg_id, rate_hz in STREAMS_HZ.items():
+            self._intervals[msg_id] = link.message_interval(msg_id)
             result = link.command_long(
-                mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, (float(msg_id), interval_us)
+                mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, (float(msg_id), 1e6 / rate_hz)
             )
             if result != mavlink2.MAV_RESULT_ACCEPTED:
                 self._event_dict("interval_refused", message_id=msg_id, result=result)
         self._wait("LOCAL_POSITION_NED", lambda: link.snapshot().position_ned_m is not None, 10.0)
-        if m.autopilot == "ardupilot":
+        if flavour == "ardupilot":
             self._set_ardupilot_thrust_option(link)
         return link
+
+    def _hover_thrust(self, link: AutopilotLink, flavour: str) -> float:
+        """MPC_THR_HOVER (PX4) or MOT_THST_HOVER (ArduPilot) read from the autopilot, or the
+        config's ``hover_thrust`` (forced, or as the fallback without an answer: warned)."""
+        v = self.cfg.vehicle
+        if v.hover_thrust_source == "config":
+            return v.hover_thrust
+        name = HOVER_PARAMS[flavour]
+        answer = link.param_read(name, timeout_s=PARAM_TIMEOUT_S, retries=2)
+        if answer is not None and 0.0 < answer < 1.0:
+            self._event_dict("hover_thrust", source=name, value=answer)
+            return answer
+        self._event_dict("hover_thrust_fallback", param=name, answer=answer, value=v.hover_thrust)
+        self._say(
+            f"warning: no valid {name} from the autopilot ({answer}); "
+            f"flying with [vehicle] hover_thrust = {v.hover_thrust}"
+        )
+        return v.hover_thrust
 
     def _set_ardupilot_thrust_option(self, link: AutopilotLink) -> None:
         """Read GUID_OPTIONS, set bit 3 on top of what is there, and check the PARAM_VALUE
         answer; an unconfirmed option is reported (event ``guid_options_unconfirmed``): the
         autopilot would read ``thrust`` as a climb rate."""
         current = link.param_read("GUID_OPTIONS", timeout_s=PARAM_TIMEOUT_S)
+        self._guid_options = current
         wanted = (int(current) if current is not None else 0) | GUID_OPTIONS_THRUST_BIT
         answer = link.param_set(
             "GUID_OPTIONS", float(wanted), mavlink2.MAV_PARAM_TYPE_INT32, timeout_s=PARAM_TIMEOUT_S
@@ -406,6 +460,27 @@ class MissionService:
             self._say("warning: GUID_OPTIONS bit 3 not confirmed; thrust may be read as climb rate")
         else:
             self._event_dict("guid_options_set", value=int(answer))
+
+    def _restore(self) -> None:
+        """Put back what start-up changed: the message intervals (as they were, or the
+        autopilot's default when it did not say) and GUID_OPTIONS."""
+        link = self.link
+        if link is None:
+            return
+        for msg_id, before in self._intervals.items():
+            interval = 0.0 if before is None or before <= 0.0 else before
+            link.command_long(
+                mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, (float(msg_id), interval), retries=1
+            )
+        if self._guid_options is not None:
+            link.param_set(
+                "GUID_OPTIONS",
+                float(self._guid_options),
+                mavlink2.MAV_PARAM_TYPE_INT32,
+                timeout_s=PARAM_TIMEOUT_S,
+                retries=1,
+            )
+        self._event_dict("link_restored_to_its_settings", intervals=len(self._intervals))
 
     def _warmup(self) -> PlanRequest:
         m = self.cfg.mission
@@ -451,10 +526,10 @@ class MissionService:
             allow_non_loopback=self.cfg.zenoh.allow_non_loopback,
         )
         self.bus.start()
+        link = self._start_link()
         self.worker = self.worker_factory(
             self.setup.terrain, self.setup.route, warmup=self._warmup()
         )
-        link = self._start_link()
         director = self.setup.director(self.controller_factory(self.setup))
         flavour = self.cfg.mavlink.autopilot
         loop = ControlLoop(
@@ -548,7 +623,7 @@ class MissionService:
         for request in self.bus.drain_commands():
             parsed = parse_command(request.body)
             if isinstance(parsed, Rejection):
-                request.answer(_refusal(f"{parsed.reason}: {parsed.detail}"))
+                self._refuse(request, f"{parsed.reason}: {parsed.detail}")
                 continue
             command = self._director_command(parsed, request)
             if command is None:
@@ -557,8 +632,13 @@ class MissionService:
             self._submit(command)
         for command_id, (request, deadline) in list(self._commands.items()):
             if now > deadline:
-                request.answer(_refusal("no answer within 1 s"))
+                self._refuse(request, "no answer within 1 s")
                 del self._commands[command_id]
+
+    def _refuse(self, request: CommandRequest, reason: str) -> None:
+        """Answer a command refused before the director saw it (counted as an event)."""
+        request.answer(_refusal(reason))
+        self._event_dict("command_refused", reason=reason)
 
     def _director_command(
         self, parsed: FlyCommand | SimpleCommand, request: CommandRequest
@@ -571,9 +651,7 @@ class MissionService:
             if isinstance(goal, list):
                 goal_xy = (float(goal[0]), float(goal[1]))
             elif self.setup.geo is None:
-                request.answer(
-                    _refusal("goal given as lat/lon, but the world is not georeferenced")
-                )
+                self._refuse(request, "goal given as lat/lon, but the world is not georeferenced")
                 return None
             else:
                 x, y = self.setup.geo.to_world(goal.lat, goal.lon)
@@ -634,6 +712,8 @@ class MissionService:
 
     def _reply(self, reply: CommandReply) -> None:
         self._replies[reply.command_id] = reply
+        if not reply.accepted:
+            self._event_dict("command_refused", command_id=reply.command_id, reason=reply.reason)
         pending = self._commands.pop(reply.command_id, None)
         if pending is not None:
             pending[0].answer(
@@ -668,10 +748,24 @@ class MissionService:
                     print(f"mission-service: {e.get('reason')}", file=sys.stderr)
                 self._exit = EXIT_OK if kind == "mission_completed" else EXIT_MISSION_ENDED
 
+    def _statustext(self, doc: dict[str, Any]) -> None:
+        """The operator's view in QGroundControl: STATUSTEXT from 1/191 for the events that
+        matter (mission start and end, replans, refusals, failsafes)."""
+        severity = STATUSTEXT_SEVERITY.get(doc["type"])
+        link = self.link
+        if severity is None or link is None:
+            return
+        detail = doc.get("reason") or doc.get("mission_id") or doc.get("threat_id") or ""
+        try:
+            link.statustext(severity, f"MS {doc['type']} {detail}".strip())
+        except OSError:  # a lost datagram, as UDP allows
+            log.debug("statustext not sent", exc_info=True)
+
     def _event_dict(self, kind: str, **fields: Any) -> None:
         self._record_event({"t": round(self.now(), 3), "type": kind, **fields})
 
     def _record_event(self, doc: dict[str, Any]) -> None:
+        self._statustext(doc)
         self.events.append(doc)
         log.info("event %s", doc)
         if self.progress is not None:
@@ -894,12 +988,37 @@ class MissionService:
             self._close_recorder(mission_id)
         if self._commander is not None:
             self._commander.close()
+        try:
+            self._restore()
+        except Exception:  # a dead link cannot be restored: say so, close the rest
+            log.exception("restoring the autopilot's settings failed")
         for closer in (self.worker, self.link, self.bus):
             if closer is not None:
                 try:
                     closer.close()
                 except Exception:  # shutting down: one failure must not keep the others open
                     log.exception("closing %s failed", type(closer).__name__)
+
+
+def flavour_of(configured: str, heartbeat_autopilot: int) -> str:
+    """The autopilot's flavour: the HEARTBEAT's ``autopilot`` field, checked against the one
+    configured (InputError, exit 2, when they disagree or ``auto`` meets an unknown autopilot)."""
+    seen = {
+        mavlink2.MAV_AUTOPILOT_PX4: "px4",
+        mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA: "ardupilot",
+    }.get(heartbeat_autopilot)
+    if configured == "auto":
+        if seen is None:
+            raise InputError(
+                f"mavlink.autopilot: auto, but the heartbeat says autopilot {heartbeat_autopilot} "
+                "(neither PX4 nor ArduPilot): set px4 or ardupilot"
+            )
+        return seen
+    if seen is not None and seen != configured:
+        raise InputError(
+            f"mavlink.autopilot: configured {configured}, but the heartbeat says {seen}"
+        )
+    return configured
 
 
 def _refusal(reason: str) -> dict[str, Any]:

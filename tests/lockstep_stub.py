@@ -299,7 +299,8 @@ def lockstep_flight(
         }
     )
     setup = load_mission(cfg)
-    stub = StubPlant(setup, flavour=cfg.mavlink.autopilot, **plant)
+    flavour = "ardupilot" if cfg.mavlink.autopilot == "ardupilot" else "px4"
+    stub = StubPlant(setup, flavour=flavour, **plant)
     planner = LockstepPlanner(RouteCache(setup.terrain, setup.route), latency_s=latency_s)
     director = setup.director(controller)
     run = Lockstep(director, stub, planner, desk=ThreatDesk(cfg.mission.threat_margin_m))

@@ -90,6 +90,8 @@ class AutopilotLink:
         self._acks: deque[CommandAck] = deque(maxlen=64)
         self._params: dict[str, tuple[float, float]] = {}
         """PARAM_VALUE answers: name -> (value, receipt time)."""
+        self._intervals: dict[int, tuple[float, float]] = {}
+        """MESSAGE_INTERVAL answers: message id -> (interval us, receipt time)."""
         self._ack_cv = threading.Condition(self._lock)
         self._telemetry = Telemetry()
         self.counters = LinkCounters()
@@ -178,6 +180,40 @@ class AutopilotLink:
                 return answer
         return None
 
+    def message_interval(self, msg_id: int, *, timeout_s: float = 0.5) -> float | None:
+        """The interval (us) the autopilot streams ``msg_id`` at (MAV_CMD_GET_MESSAGE_INTERVAL,
+        answered by MESSAGE_INTERVAL: -1 disabled, 0 not available), or None without an answer."""
+        sent_at = self._clock()
+        self.send(
+            self.mav.command_long_encode(
+                self.target_system,
+                AUTOPILOT_COMPONENT,
+                mavlink2.MAV_CMD_GET_MESSAGE_INTERVAL,
+                0,
+                float(msg_id),
+                0,
+                0,
+                0,
+                0,
+                0,
+                0,
+            )
+        )
+        deadline = sent_at + timeout_s
+        with self._ack_cv:
+            while True:
+                got = self._intervals.get(msg_id)
+                if got is not None and got[1] >= sent_at:
+                    return got[0]
+                remaining = deadline - self._clock()
+                if remaining <= 0:
+                    return None
+                self._ack_cv.wait(timeout=min(remaining, 0.05))
+
+    def statustext(self, severity: int, text: str) -> None:
+        """STATUSTEXT from us (ground stations show it); cut to the message's 50 characters."""
+        self.send(self.mav.statustext_encode(severity, text.encode("ascii", "replace")[:50]))
+
     def param_read(self, name: str, *, timeout_s: float = 1.0, retries: int = 3) -> float | None:
         """PARAM_REQUEST_READ by name; the value the autopilot reports, or None."""
         for _ in range(retries):
@@ -260,6 +296,9 @@ class AutopilotLink:
                 self.counters.stale_telemetry += 1
             if name == "COMMAND_ACK":
                 self._acks.append(CommandAck(int(msg.command), int(msg.result), now))
+                self._ack_cv.notify_all()
+            elif name == "MESSAGE_INTERVAL":
+                self._intervals[int(msg.message_id)] = (float(msg.interval_us), now)
                 self._ack_cv.notify_all()
             elif name == "PARAM_VALUE":
                 raw = msg.param_id

@@ -81,10 +81,15 @@ class FlightController:
         velocity_m_s: FloatArray,
         trajectory: ReferenceSource,
         attitude_q: FloatArray | None = None,
+        *,
+        on_ground: bool = False,
     ) -> ControlCommand:
-        """Advance one control period from the measured state at ``t_s``."""
+        """Advance one control period from the measured state at ``t_s``; ``on_ground`` freezes
+        the disturbance observer (the ground, not a disturbance, holds the vehicle)."""
         window = self.window(trajectory, t_s)
-        estimate = self._observer.update(velocity_m_s, self._acc_cmd, self._params.period_s)
+        estimate = self._observer.update(
+            velocity_m_s, self._acc_cmd, self._params.period_s, frozen=on_ground
+        )
         out = self._mpc.step(
             MpcInput(
                 position_m=np.asarray(position_m, dtype=np.float64),

@@ -69,20 +69,27 @@ class DisturbanceObserver:
         self.estimate: DisturbanceEstimate | None = None
 
     def update(
-        self, velocity_m_s: FloatArray, commanded_acc_m_s2: FloatArray, dt_s: float
+        self,
+        velocity_m_s: FloatArray,
+        commanded_acc_m_s2: FloatArray,
+        dt_s: float,
+        *,
+        frozen: bool = False,
     ) -> DisturbanceEstimate:
         """One predict-correct step (per axis, on Python floats: about 10 us in the control loop).
 
         ``velocity_m_s`` is the velocity measured now, ``commanded_acc_m_s2`` the acceleration
-        commanded over the last ``dt_s``. The first call (or a non-finite input, or dt <= 0)
-        initialises ``v = y``, keeps the previous ``d`` (zero at first).
+        commanded over the last ``dt_s``. The first call (or a non-finite input, or dt <= 0, or
+        ``frozen``: on the ground, where the commanded acceleration meets the ground's reaction
+        and no disturbance may be learnt) initialises ``v = y``, keeps the previous ``d`` (zero
+        at first).
         """
         y = np.asarray(velocity_m_s, dtype=np.float64).tolist()
         a_cmd = np.asarray(commanded_acc_m_s2, dtype=np.float64).tolist()
         prev = self.estimate
         d_prev = [0.0, 0.0, 0.0] if prev is None else prev.disturbance_m_s2.tolist()
         finite = math.isfinite(dt_s) and dt_s > 0.0 and all(map(math.isfinite, y + a_cmd))
-        if prev is None or not finite:
+        if prev is None or not finite or frozen:
             v = [c if math.isfinite(c) else 0.0 for c in y]
             d = d_prev
             a_safe = [c if math.isfinite(c) else 0.0 for c in a_cmd]

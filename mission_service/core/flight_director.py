@@ -115,6 +115,13 @@ NO_CLEARANCE_M = -1.0e4
 """The clearance of a stop during a landing (below clearance already: no floor)."""
 CLIMB_BACK_TOLERANCE_M = 0.3
 """A vehicle taken over this far below the MPC's floor first climbs back to it."""
+CONTACT_SPEED_M_S = 0.1
+CONTACT_DEPTH_M = 0.3
+CONTACT_TIME_S = 0.5
+"""Touchdown: the vehicle descends slower than CONTACT_SPEED while the descent reference is more
+than CONTACT_DEPTH below it, for CONTACT_TIME (the real ground may be above the DEM)."""
+LANDED_SETTLE_S = 1.0
+"""On the ground, idle thrust this long before the disarm is asked (without a landed state)."""
 ESCAPE_MARGIN_M = 1.0
 """An escape aims this far outside the zone that covers the vehicle (then snaps to a free node)."""
 LEAD_WINDOW = 8
@@ -180,7 +187,9 @@ class DirectorParams:
     plan_timeout_s: float = 2.0
     plan_timeout_factor: float = 5.0
     command_timeout_s: float = 0.8
-    disarm_wait_s: float = 5.0
+    land_timeout_s: float = 30.0
+    """A landing not ended (on the ground and disarmed) this long after it began is handed to
+    the autopilot's own land mode."""
     autoland_wait_s: float = 30.0
     brake_lookahead_s: float = 2.0
     lead_margin_s: float = 0.005
@@ -318,6 +327,9 @@ class FlightDirector:
         self._tel_armed = False
         self._landed_state = LandedState.UNDEFINED
         self._quality: StateQuality | None = None
+        self._contact_since_s: float | None = None
+        """Since when the ground has held the landing vehicle (touchdown after CONTACT_TIME_S)."""
+        self._land_started_s = math.inf
         # vehicle requests
         self._request_id = 0
         self._asked: VehicleRequest | None = None
@@ -326,7 +338,6 @@ class FlightDirector:
         self._mode_ok = False
         self._stage_since_s = 0.0
         self._engaged_at_s = math.inf
-        self._disarm_sent = False
         self._handover = False
         self._link_down: tuple[float, float] | None = None
         """(the last sample before the loss, when the loss was seen) while the link is down."""
@@ -751,13 +762,11 @@ class FlightDirector:
                 self.params.arm_attempts,
                 "the autopilot refused to arm",
             )
-        elif self._stage is Stage.LANDED and kind is RequestKind.DISARM:
-            if not ok:  # the autopilot does not believe it has landed: its own land mode
-                self._emit(out, "land_handover", t, result=done.code)
-                self._handover = True
-                self._streaming = False
-                self._stage_since_s = t
-                self._ask(RequestKind.LAND_MODE, out)
+        elif self._stage is Stage.LANDED and kind is RequestKind.DISARM and not ok:
+            # the autopilot does not believe it has landed yet: ask again (the land timeout
+            # hands over to its own land mode)
+            self._emit(out, "disarm_refused", t, result=done.code)
+            self._retry_at_s = t + self.params.retry_after_s
         elif self._stage is Stage.STOPPING and kind is RequestKind.HOLD_MODE:
             self._emit(out, "hold_commanded", t, result=done.code)
             self._streaming = False
@@ -781,6 +790,13 @@ class FlightDirector:
         prm = self.params
         if self._stage is Stage.FLYING and self._settle_until_s is not None:
             self._settle(t, out)
+        if (
+            self._stage is Stage.FLYING
+            and self._phase.phase is Phase.LAND
+            and t - self._land_started_s > prm.land_timeout_s
+        ):
+            self._hand_over_landing(t, out, "no touchdown within land_timeout_s")
+            return
         if self._stage is Stage.ENGAGING:
             self._sequence_engaging(t, ap, out)
         elif self._stage is Stage.LINK_DOWN:
@@ -904,21 +920,38 @@ class FlightDirector:
             )
 
     def _sequence_landed(self, t: float, ap: AutopilotStatus | None, out: _Outputs) -> None:
+        """On the ground: idle thrust; disarm once the autopilot says ON_GROUND (its land
+        detector wants low thrust for a while), or after ``LANDED_SETTLE_S`` where it says
+        nothing; a refusal is asked again; past ``land_timeout_s`` from the start of the landing
+        the autopilot's own land mode takes over (MAV_CMD_NAV_LAND)."""
         prm = self.params
         if ap is not None and not ap.armed:
             self._emit(out, "disarmed", t)
             self._complete(t, out)
             return
-        waited = t - self._stage_since_s
         if self._handover:
-            if waited > prm.autoland_wait_s:
+            if t - self._stage_since_s > prm.autoland_wait_s:
                 self._end(out, t, "the autopilot did not disarm after its own landing")
             return
-        if not self._disarm_sent:
-            self._disarm_sent = True
+        if t - self._land_started_s > prm.land_timeout_s:
+            self._hand_over_landing(t, out, "not disarmed within land_timeout_s")
+            return
+        if self._asked is not None or t < self._retry_at_s:
+            return
+        settled = t - self._stage_since_s >= LANDED_SETTLE_S
+        on_ground = self._landed_state is LandedState.ON_GROUND or (
+            self._landed_state is LandedState.UNDEFINED and settled
+        )
+        if on_ground:
             self._ask(RequestKind.DISARM, out)
-        elif waited > prm.disarm_wait_s and self._asked is None:
-            self._end(out, t, "the autopilot did not disarm after the landing")
+
+    def _hand_over_landing(self, t: float, out: _Outputs, why: str) -> None:
+        """The autopilot lands by itself (MAV_CMD_NAV_LAND); the stream stops."""
+        self._emit(out, "land_handover", t, reason=why)
+        self._set_stage(Stage.LANDED, t)
+        self._handover = True
+        self._streaming = False
+        self._ask(RequestKind.LAND_MODE, out)
 
     def _complete(self, t: float, out: _Outputs) -> None:
         self._emit(out, "mission_completed", t)
@@ -1429,7 +1462,6 @@ class FlightDirector:
     def _begin_flight(self, t: float, out: _Outputs, *, already_armed: bool) -> None:
         self._set_stage(Stage.FLYING, t)
         self._engaged_at_s = t
-        self._disarm_sent = False
         self._handover = False
         self._emit(out, "engaged", t, mode=self.params.flavour, already_armed=already_armed)
         if self._airborne:  # hold where it is; a fly replans from here
@@ -1458,6 +1490,8 @@ class FlightDirector:
         p, v, a, _ = self._reference.sample(t)
         self._reference = landing_reference(t, p, v, a, self.terrain, self._maneuver)
         self._phase = MissionState(Phase.LAND, t)
+        self._land_started_s = t
+        self._contact_since_s = None
 
     def _rebase(self, t: float) -> None:
         """Restart the phase's reference from the measured state (the command history is
@@ -1517,7 +1551,10 @@ class FlightDirector:
             self._count(fallbacks=1)
             return self._braking_setpoint(v), None, True
         try:
-            cmd = self._controller.step(t, p, v, self._reference, self._attitude)
+            on_ground = self._phase.phase is Phase.TAKEOFF and self._on_ground()
+            cmd = self._controller.step(
+                t, p, v, self._reference, self._attitude, on_ground=on_ground
+            )
         except Exception:  # a broken step: brake this tick, count it, try again next tick
             self._count(errors=1, fallbacks=1)
             return self._braking_setpoint(v), None, True
@@ -1548,13 +1585,39 @@ class FlightDirector:
             mission_id=self._mission.mission_id,
         )
 
+    def _landed_verdict(
+        self, t: float, p: FloatArray, v: FloatArray, ref: ReferenceSource, out: _Outputs
+    ) -> bool | None:
+        """Whether a landing has touched down: the autopilot says ON_GROUND (EXTENDED_SYS_STATE),
+        or the ground stopped the vehicle (it no longer descends while the descent reference went
+        on ``CONTACT_DEPTH_M`` below it for ``CONTACT_TIME_S``); None where the autopilot says
+        nothing and there is no contact (then the terrain model decides)."""
+        if self._phase.phase is not Phase.LAND:
+            return None
+        ref_z = float(ref.sample(t)[0][2])
+        stopped = abs(float(v[2])) <= CONTACT_SPEED_M_S and ref_z < float(p[2]) - CONTACT_DEPTH_M
+        if not stopped:
+            self._contact_since_s = None
+        elif self._contact_since_s is None:
+            self._contact_since_s = t
+        contact = self._contact_since_s is not None and t - self._contact_since_s >= CONTACT_TIME_S
+        if contact:
+            self._emit(
+                out,
+                "touchdown",
+                t,
+                height_above_dem_m=round(
+                    float(p[2]) - float(self.terrain.height_at(p[0], p[1])), 3
+                ),
+            )
+        if self._landed_state is not LandedState.UNDEFINED:
+            return contact or self._landed_state is LandedState.ON_GROUND
+        return True if contact else None
+
     def _advance(self, t: float, p: FloatArray, v: FloatArray, tick: Tick, out: _Outputs) -> None:
         ref = self._reference
         assert ref is not None
-        ap = tick.autopilot
-        landed = None
-        if ap is not None and ap.landed_state is not LandedState.UNDEFINED:
-            landed = ap.landed_state is LandedState.ON_GROUND
+        landed = self._landed_verdict(t, p, v, ref, out)
         before = self._phase
         if self._end_of[0] is not ref:
             self._end_of = (ref, ref.sample(ref.t_end_s)[0])
