@@ -247,7 +247,13 @@ def _cmd_threat_add(args: argparse.Namespace) -> int:
     from mission_service.adapters.zenoh_bus import publish_threat
 
     matched = publish_threat(
-        _zenoh_section(args.config), args.id, args.x, args.y, args.radius_m, args.ttl_s
+        _zenoh_section(args.config),
+        args.id,
+        args.x,
+        args.y,
+        args.radius_m,
+        args.ttl_s,
+        wgs84=args.wgs84,
     )
     print(f"threat {args.id} published{'' if matched else ' (no subscriber matched)'}")
     return 0
@@ -391,6 +397,7 @@ def build_parser() -> argparse.ArgumentParser:
     ta.add_argument("y", type=float)
     ta.add_argument("--radius-m", type=float, default=10.0)
     ta.add_argument("--ttl-s", type=float)
+    ta.add_argument("--wgs84", action="store_true", help="X Y are LAT LON in degrees")
     ta.add_argument("--config")
     ta.set_defaults(func=_cmd_threat_add)
     tr = thsub.add_parser("remove", help="DELETE a threat")

@@ -47,7 +47,8 @@ class VehicleConfig(_Section):
     does not answer MPC_THR_HOVER / MOT_THST_HOVER, or the value used with
     ``hover_thrust_source = "config"``."""
     hover_thrust_source: Literal["autopilot", "config"] = "autopilot"
-    """Where the hover thrust comes from: the autopilot's parameter (default) or ``hover_thrust``."""
+    """Where the hover thrust comes from: the autopilot's parameter (default) or
+    ``hover_thrust``."""
 
 
 class GeoPoint(_Section):

@@ -26,9 +26,11 @@ import zenoh
 from mission_service.adapters.terrain_files import BUNDLED_TERRAIN
 from mission_service.adapters.zenoh_bus import zenoh_config
 from mission_service.config import Config, config_from_mapping
-from mission_service.mission_setup import load_mission
+from mission_service.mission_setup import MissionSetup, load_mission
 from mission_service.service import MissionService, install_signal_handlers
 
+PLAIN_GRIDS = frozenset({".npy", ".npz", ".asc"})
+"""Terrain files without a CRS of their own (georeferenced, if at all, by ``[mission] origin``)."""
 DEMO_THREAT_ID = "demo-threat"
 DEMO_THREAT_RADIUS_M = 6.0
 PUBLISH_AFTER_FRACTION = 0.3
@@ -61,11 +63,29 @@ def demo_config(mavlink_port: int, zenoh_port: int, **mission: Any) -> Config:
 
 
 def stub_command(
-    cfg: Config, port: int, extra_args: tuple[str, ...] = (), module: str = "sitl_stub"
+    cfg: Config,
+    port: int,
+    extra_args: tuple[str, ...] = (),
+    module: str = "sitl_stub",
+    *,
+    setup: MissionSetup | None = None,
 ) -> list[str]:
-    """The SITL stub's command line for a config, dialling ``udpout:127.0.0.1:port``."""
+    """The SITL stub's command line for a config, dialling ``udpout:127.0.0.1:port``.
+
+    With the loaded ``setup`` of a georeferenced world the stub gets ``--origin`` (its local
+    origin on WGS84, as GPS would place it) and, for a DEM with its own CRS, no ``--home``.
+    """
     hx, hy = cfg.mission.home_xy
     terrain = cfg.mission.terrain if cfg.mission.terrain is not None else BUNDLED_TERRAIN
+    place = ["--home", f"{hx},{hy}"]
+    if setup is not None and setup.geo is not None:
+        home = setup.home_world_m
+        lat, lon = setup.geo.to_wgs84(home[0], home[1])
+        origin = ["--origin", f"{float(lat)!r},{float(lon)!r},{float(home[2])!r}"]
+        own_crs = terrain.suffix.lower() not in PLAIN_GRIDS or (
+            terrain.suffix.lower() == ".asc" and terrain.with_suffix(".prj").exists()
+        )
+        place = origin if own_crs else [*place, *origin]
     return [
         sys.executable,
         "-m",
@@ -74,8 +94,7 @@ def stub_command(
         f"udpout:127.0.0.1:{port}",
         "--terrain",
         str(terrain),
-        "--home",
-        f"{hx},{hy}",
+        *place,
         "--autopilot",
         "ardupilot" if cfg.mavlink.autopilot == "ardupilot" else "px4",
         "--hover-thrust",

@@ -7,7 +7,7 @@ config with ``[mission] start``, ``goal`` and ``home`` as world ``(x, y)`` tuple
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import cached_property
 from pathlib import Path
 
@@ -43,10 +43,15 @@ class MissionSetup:
     mpc: MpcParams
     flatness: FlatnessParams
     route: RouteSettings
+    home_m: FloatArray | None = None
+    """The autopilot's own local origin where it said (GPS_GLOBAL_ORIGIN), else None."""
 
     @cached_property
     def home_world_m(self) -> FloatArray:
-        """The autopilot's local origin in the world: ``[mission] home`` on the terrain."""
+        """The autopilot's local origin in the world: the one it reported (its GPS origin, z
+        its altitude AMSL), else ``[mission] home`` on the terrain."""
+        if self.home_m is not None:
+            return self.home_m
         hx, hy = self.cfg.mission.home_xy
         return np.array([hx, hy, float(self.terrain.height_at(hx, hy))])
 
@@ -106,17 +111,19 @@ class MissionSetup:
             self.controller() if controller is None else controller,
         )
 
-    def with_autopilot(self, flavour: str, hover_thrust: float) -> MissionSetup:
-        """The same mission for the autopilot found on the link: its flavour and the hover
-        thrust it reports (which sets ``f_max`` when the config leaves it to the default, and so
-        the MPC's boxes and the reference's limits)."""
+    def with_autopilot(
+        self, flavour: str, hover_thrust: float, home_m: FloatArray | None = None
+    ) -> MissionSetup:
+        """The same mission for the autopilot found on the link: its flavour, the hover thrust
+        it reports (which sets ``f_max`` when the config leaves it to the default, and so the
+        MPC's boxes and the reference's limits) and, where it said, its local origin."""
         cfg = self.cfg.model_copy(
             update={
                 "vehicle": self.cfg.vehicle.model_copy(update={"hover_thrust": hover_thrust}),
                 "mavlink": self.cfg.mavlink.model_copy(update={"autopilot": flavour}),
             }
         )
-        return _assemble(cfg, self.terrain, self.blocks)
+        return replace(_assemble(cfg, self.terrain, self.blocks), home_m=home_m)
 
     def controller(self) -> FlightController:
         """A fresh controller (MPC set up once, here)."""

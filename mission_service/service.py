@@ -38,6 +38,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 from mission_service.adapters.autopilot_dialect import (
+    PositionCheck,
     autopilot_status,
     outcome,
     request_command,
@@ -96,6 +97,8 @@ STREAMS_HZ = {
 """The telemetry the director needs, asked for with MAV_CMD_SET_MESSAGE_INTERVAL (restored on
 exit)."""
 HOVER_PARAMS = {"px4": "MPC_THR_HOVER", "ardupilot": "MOT_THST_HOVER"}
+ORIGIN_WAIT_S = 2.0
+"""How long start-up waits for GPS_GLOBAL_ORIGIN (then HOME_POSITION)."""
 STATUSTEXT_SEVERITY = {
     "mission_accepted": mavlink2.MAV_SEVERITY_INFO,
     "mission_started": mavlink2.MAV_SEVERITY_INFO,
@@ -190,8 +193,10 @@ class ControlLoop:
         t_origin_s: float,
         home_world_m: np.ndarray,
         flavour: str,
+        position_check: PositionCheck | None = None,
     ) -> None:
         self.director = director
+        self.position_check = position_check
         self.link = link
         self.clock = clock
         self.t_origin_s = t_origin_s
@@ -252,7 +257,7 @@ class ControlLoop:
         tick = Tick(
             now - self.t_origin_s,
             vehicle_sample(tel, now, self.home_world_m),
-            autopilot_status(tel, now, self.flavour),
+            autopilot_status(tel, now, self.flavour, self.position_check),
         )
         commands: list[Command] = []
         while True:
@@ -413,7 +418,7 @@ class MissionService:
         )
         flavour = flavour_of(m.autopilot, link.snapshot().autopilot_type)
         hover = self._hover_thrust(link, flavour)
-        self.setup = self.setup.with_autopilot(flavour, hover)
+        self.setup = self.setup.with_autopilot(flavour, hover, self._autopilot_origin(link))
         self.cfg = self.setup.cfg
         for msg_id, rate_hz in STREAMS_HZ.items():
             self._intervals[msg_id] = link.message_interval(msg_id)
@@ -426,6 +431,32 @@ class MissionService:
         if flavour == "ardupilot":
             self._set_ardupilot_thrust_option(link)
         return link
+
+    def _autopilot_origin(self, link: AutopilotLink) -> np.ndarray | None:
+        """In a georeferenced world without a configured ``home``: the autopilot's own local
+        origin, from GPS_GLOBAL_ORIGIN (asked with MAV_CMD_REQUEST_MESSAGE), else from
+        HOME_POSITION, as a world point (z its altitude AMSL); None elsewhere or without an
+        answer (then ``home`` defaults to the start, warned)."""
+        geo = self.setup.geo
+        if geo is None or self.cfg.mission.home_given is not None:
+            return None
+        for msg_id in (
+            mavlink2.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN,
+            mavlink2.MAVLINK_MSG_ID_HOME_POSITION,
+        ):
+            link.command_long(mavlink2.MAV_CMD_REQUEST_MESSAGE, (float(msg_id),), retries=1)
+            deadline = self.clock.monotonic() + ORIGIN_WAIT_S
+            while link.snapshot().gps_origin is None and self.clock.monotonic() < deadline:
+                self.clock.sleep(0.02)
+            origin = link.snapshot().gps_origin
+            if origin is not None:
+                lat, lon, alt = origin
+                x, y = geo.to_world(lat, lon)
+                self._event_dict("autopilot_origin", lat=lat, lon=lon, alt_amsl_m=alt)
+                return np.array([float(x), float(y), alt])
+        self._event_dict("no_autopilot_origin")
+        self._say("warning: the autopilot sent no GPS_GLOBAL_ORIGIN or HOME_POSITION; home = start")
+        return None
 
     def _hover_thrust(self, link: AutopilotLink, flavour: str) -> float:
         """MPC_THR_HOVER (PX4) or MOT_THST_HOVER (ArduPilot) read from the autopilot, or the
@@ -532,8 +563,10 @@ class MissionService:
         )
         director = self.setup.director(self.controller_factory(self.setup))
         flavour = self.cfg.mavlink.autopilot
+        geo = self.setup.geo
+        check = None if geo is None else PositionCheck(geo, self.setup.home_world_m)
         loop = ControlLoop(
-            director, link, self.clock, self.t_origin_s, self.setup.home_world_m, flavour
+            director, link, self.clock, self.t_origin_s, self.setup.home_world_m, flavour, check
         )
         self.loop = loop
         self._commander = Commander(link, flavour, loop.commands)
@@ -786,6 +819,8 @@ class MissionService:
             "plan_ms": plan.plan_ms,
             "build_ms": plan.build_ms,
         }
+        if self.setup.geo is not None:
+            doc["waypoints_wgs84"] = self.setup.geo.waypoints_wgs84(plan.waypoints_m)
         self._plan_outstanding = False
         self.plans.append(doc)
         recorder = self._recorders.get(plan.mission_id)
@@ -853,6 +888,7 @@ class MissionService:
                 received_unix_s=ev.received_unix_s,
                 extent=extent,
                 max_radius_m=self.cfg.zenoh.max_radius_m,
+                geo=self.setup.geo,
             )
             if isinstance(parsed, Rejection):
                 self.desk.book.reject(parsed)
@@ -956,8 +992,13 @@ class MissionService:
             return
         s = r.status
         tel = self.link.snapshot() if self.link else None
+        geo: dict[str, Any] = {}
+        if self.setup.geo is not None and s.position_m is not None:
+            lat, lon = self.setup.geo.to_wgs84(s.position_m[0], s.position_m[1])
+            geo = {"lat": float(lat), "lon": float(lon), "alt_amsl_m": s.position_m[2]}
         bus.publish_state(
-            {
+            geo
+            | {
                 "t": round(self.now(), 3),
                 "vehicle": self.cfg.vehicle.id,
                 "phase": s.log_phase or "idle",

@@ -142,6 +142,7 @@ def flight(
         mav_port, free_port(socket.SOCK_STREAM), mission=mission, mavlink=mavlink, zenoh=zenoh
     )
     setup = load_mission(cfg)
+    cfg = setup.cfg  # lat/lon positions resolved to world metres
     service = MissionService(
         setup,
         tmp_path,
@@ -153,7 +154,9 @@ def flight(
     config_file = tmp_path / "threat-cli.toml"
     write_threat_cli_config(config_file, cfg)
     relay = None if relay_seed is None else UdpRelay(cfg_port(cfg), seed=relay_seed).start()
-    args = stub_command(cfg, relay.port if relay else cfg_port(cfg), stub_args, stub_module)
+    args = stub_command(
+        cfg, relay.port if relay else cfg_port(cfg), stub_args, stub_module, setup=setup
+    )
     stub = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     result: list[int] = []
     thread = threading.Thread(target=lambda: result.append(service.run()), daemon=True)

@@ -22,6 +22,7 @@ from mission_service.adapters.frames import (
     ned_to_enu,
     quat_ned_frd_to_enu_flu,
 )
+from mission_service.adapters.geodesy import GeoFrame
 from mission_service.core.vehicle import (
     AutopilotStatus,
     LandedState,
@@ -99,8 +100,34 @@ def vehicle_sample(tel: Telemetry, now_s: float, home_world_m: FloatArray) -> Ve
     )
 
 
-def autopilot_status(tel: Telemetry, now_s: float, flavour: str) -> AutopilotStatus | None:
-    """Armed, mode, landed state and reboots from the newest HEARTBEAT (None before one)."""
+class PositionCheck:
+    """GLOBAL_POSITION_INT against LOCAL_POSITION_NED placed on WGS84: the local position in
+    the world (through ``home``) and the global fix in the world (through ``geo``), their
+    horizontal distance; computed once per new fix."""
+
+    def __init__(self, geo: GeoFrame, home_world_m: FloatArray) -> None:
+        self.geo = geo
+        self.home_world_m = home_world_m
+        self._last: tuple[int, float | None] = (-2, None)
+
+    def __call__(self, tel: Telemetry) -> float | None:
+        fix, local = tel.global_position, tel.position_ned_m
+        if fix is None or local is None:
+            return None
+        if self._last[0] == tel.global_position_boot_ms:
+            return self._last[1]
+        x, y = self.geo.to_world(fix[0], fix[1])
+        p = local_ned_to_world_enu(local, self.home_world_m)
+        distance = math.hypot(float(x) - float(p[0]), float(y) - float(p[1]))
+        self._last = (tel.global_position_boot_ms, distance)
+        return distance
+
+
+def autopilot_status(
+    tel: Telemetry, now_s: float, flavour: str, check: PositionCheck | None = None
+) -> AutopilotStatus | None:
+    """Armed, mode, landed state and reboots from the newest HEARTBEAT (None before one), and
+    the global/local cross-check where the world is georeferenced."""
     if not math.isfinite(tel.heartbeat_rx_s):
         return None
     try:
@@ -114,4 +141,5 @@ def autopilot_status(tel: Telemetry, now_s: float, flavour: str) -> AutopilotSta
         landed_state=landed,
         reboots=tel.reboots,
         custom_mode=tel.custom_mode,
+        position_disagreement_m=None if check is None else check(tel),
     )

@@ -42,6 +42,15 @@ class Telemetry:
     autopilot_type: int = 0
     landed_state: int = 0
     """EXTENDED_SYS_STATE ``landed_state`` (0: undefined, or never sent)."""
+    gps_origin: tuple[float, float, float] | None = None
+    """GPS_GLOBAL_ORIGIN (or HOME_POSITION when no origin came): lat, lon (deg), alt AMSL (m) of
+    the autopilot's local origin."""
+    origin_from_home: bool = False
+    """``gps_origin`` came from HOME_POSITION."""
+    global_position: tuple[float, float, float] | None = None
+    """GLOBAL_POSITION_INT: lat, lon (deg), alt AMSL (m)."""
+    global_position_boot_ms: int = -1
+    """The ``time_boot_ms`` of ``global_position``."""
     any_rx_s: float = float("-inf")
     reboots: int = 0
 
@@ -352,4 +361,17 @@ def apply_message(t: Telemetry, msg: Any, now_s: float) -> tuple[Telemetry, bool
         return replace(t, attitude_q_ned_frd=q, attitude_rx_s=now_s), False
     if name == "EXTENDED_SYS_STATE":
         return replace(t, landed_state=int(msg.landed_state)), False
+    if name == "GPS_GLOBAL_ORIGIN":
+        origin = (msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3)
+        return replace(t, gps_origin=origin, origin_from_home=False), False
+    if name == "HOME_POSITION" and (t.gps_origin is None or t.origin_from_home):
+        # HOME_POSITION's lat/lon/alt less its local (x, y, z) is the origin; the service asks for
+        # it only where GPS_GLOBAL_ORIGIN does not come, and at the origin x = y = z = 0
+        home = (msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3)
+        if (msg.x, msg.y, msg.z) == (0.0, 0.0, 0.0):
+            return replace(t, gps_origin=home, origin_from_home=True), False
+        return t, False
+    if name == "GLOBAL_POSITION_INT":
+        fix = (msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3)
+        return replace(t, global_position=fix, global_position_boot_ms=int(msg.time_boot_ms)), False
     return t, False

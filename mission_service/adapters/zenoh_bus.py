@@ -780,8 +780,10 @@ def publish_threat(
     environ: Mapping[str, str] | None = None,
     unix_clock: Clock = time.time,
     seq_source: Callable[[], int] | None = None,
+    wgs84: bool = False,
 ) -> bool:
-    """PUT a threat report on ``{prefix}/threats/{threat_id}`` (``mission-service threat add``).
+    """PUT a threat report on ``{prefix}/threats/{threat_id}`` (``mission-service threat add``);
+    with ``wgs84`` the centre ``(x, y)`` is ``(lat, lon)`` in degrees.
 
     The report is checked first (id, finite numbers, ``0 < radius_m <= max_radius_m``,
     ``ttl_s > 0``; the terrain check is the service's) and :class:`InputError` names the problem.
@@ -790,7 +792,13 @@ def publish_threat(
     (:func:`signer`: ``stamp = unix_clock()``, the next ``seq``). Returns whether a subscriber
     matched within ``match_timeout_s``.
     """
-    report = ThreatReport(id=threat_id, x=x, y=y, radius_m=radius_m, ttl_s=ttl_s)
+    try:
+        report = ThreatReport.model_validate(
+            {"id": threat_id, "radius_m": radius_m, "ttl_s": ttl_s}
+            | ({"lat": x, "lon": y} if wgs84 else {"x": x, "y": y})
+        )
+    except ValueError as err:
+        raise InputError(f"threat {threat_id!r}: {str(err).splitlines()[0]}") from None
     problem = check_report(report, threat_id, cfg.max_radius_m)
     if problem is not None:
         raise InputError(f"threat {threat_id!r}: {problem.reason}: {problem.detail}")

@@ -196,6 +196,9 @@ class DirectorParams:
     late_ticks: int = 2
     influence_m: float = 2.0
     """A removed zone concerns the path when the path passes within its radius plus this."""
+    max_position_disagreement_m: float = 5.0
+    """GLOBAL_POSITION_INT farther than this from the local position on WGS84: no engage; in
+    flight an event and a hold."""
     takeover_hold_s: float = 3.0
     """After a take-over, how long the vehicle holds where it is before anything else."""
     flavour: str = "px4"
@@ -508,6 +511,12 @@ class FlightDirector:
         heard_since_engaged = t - ap.heartbeat_age_s > self._engaged_at_s
         if t - self._engaged_at_s <= self.params.mode_grace_s or not heard_since_engaged:
             return
+        apart = ap.position_disagreement_m
+        held = self._phase.phase is Phase.PAUSE and self._pause_reason == "position"
+        if apart is not None and apart > self.params.max_position_disagreement_m and not held:
+            self._emit(out, "position_mismatch", t, apart_m=round(apart, 2))
+            if self._phase.phase is not Phase.LAND:
+                self._pause(t, "position", out)
         if not ap.in_control_mode:
             self._emit(out, "mode_changed", t, custom_mode=ap.custom_mode)
             self._end(
@@ -851,6 +860,15 @@ class FlightDirector:
                 self._ask(RequestKind.ARM, out)
             return
         if t - self._stage_since_s < prm.stream_before_mode_s:
+            return
+        apart = None if ap is None else ap.position_disagreement_m
+        if apart is not None and apart > prm.max_position_disagreement_m:
+            self._end(
+                out,
+                t,
+                f"the autopilot's GPS and local positions are {apart:.1f} m apart "
+                f"(more than {prm.max_position_disagreement_m:g} m): not engaging",
+            )
             return
         if self._attitude is None:
             if t - self._stage_since_s > prm.connect_timeout_s:

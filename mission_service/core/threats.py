@@ -49,7 +49,7 @@ import math
 import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any, Literal, Protocol
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
@@ -61,6 +61,7 @@ from mission_service.core.signed import (
     check_signature,
     decode_object,
 )
+from mission_service.types import NoFlyZone
 
 __all__ = [
     "DEFAULT_MAX_RADIUS_M",
@@ -100,14 +101,24 @@ class ThreatReport(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
 
     id: str
-    x: float
-    y: float
+    x: float | None = None
+    y: float | None = None
+    lat: float | None = Field(default=None, ge=-90.0, le=90.0)
+    lon: float | None = Field(default=None, ge=-180.0, le=180.0)
     radius_m: float = 10.0
     stamp: float | None = None
     ttl_s: float | None = None
     sender: str | None = Field(default=None, pattern=r"^[A-Za-z0-9_.@\-]{1,64}$")
     seq: int | None = Field(default=None, ge=1, le=MAX_SEQ)
     hmac: str | None = Field(default=None, pattern=r"^[0-9a-fA-F]{64}$")
+
+
+class Georeferencer(Protocol):
+    """What a lat/lon report needs of the world's WGS84 frame (``adapters.geodesy.GeoFrame``)."""
+
+    def zone_to_world(self, lat_deg: float, lon_deg: float, radius_m: float) -> NoFlyZone:
+        """A world disk holding the geodesic disk of ``radius_m`` around ``(lat, lon)``."""
+        ...
 
 
 @dataclass(frozen=True)
@@ -132,9 +143,21 @@ def check_report(report: ThreatReport, key_threat_id: str, max_radius_m: float) 
         return Rejection("bad_key", f"threat id {key_threat_id[:80]!r} in the key is malformed")
     if report.id != key_threat_id:
         return Rejection("id_mismatch", f"id {report.id[:80]!r} != key id {key_threat_id!r}")
-    numbers = (report.x, report.y, report.radius_m, report.stamp, report.ttl_s)
+    numbers = (
+        report.x,
+        report.y,
+        report.lat,
+        report.lon,
+        report.radius_m,
+        report.stamp,
+        report.ttl_s,
+    )
     if not all(math.isfinite(v) for v in numbers if v is not None):
         return Rejection("non_finite", "a number is NaN or infinite")
+    world = (report.x is not None, report.y is not None)
+    wgs84 = (report.lat is not None, report.lon is not None)
+    if not ((all(world) and not any(wgs84)) or (all(wgs84) and not any(world))):
+        return Rejection("schema", "give the centre as x and y, or as lat and lon")
     if not 0.0 < report.radius_m <= max_radius_m:
         return Rejection("radius", f"radius_m={report.radius_m} not in (0, {max_radius_m}]")
     if report.ttl_s is not None and report.ttl_s <= 0.0:
@@ -204,12 +227,15 @@ def parse_threat(
     max_radius_m: float = DEFAULT_MAX_RADIUS_M,
     hmac_key: bytes | None = None,
     key_expr: str | None = None,
+    geo: Georeferencer | None = None,
 ) -> Threat | Rejection:
     """Decode and validate one report; never raises, whatever the bytes.
 
     ``key_threat_id`` is the key after ``{prefix}/threats/``; the rules, reasons and the expiry
     formula are in the module docstring. With ``hmac_key`` the report must be signed for ``put``
     on ``key_expr`` (the full key; ValueError when it is not given), checked before any other rule.
+    A centre given as ``lat``/``lon`` is placed in the world by ``geo`` (the disk the world holds
+    the geodesic one in; reason ``not_georeferenced`` without a ``geo``).
     """
     decoded = decode_object(bytes(payload), MAX_PAYLOAD_BYTES)
     if isinstance(decoded, Rejection):
@@ -236,13 +262,21 @@ def parse_threat(
             if remaining_s <= 0.0:
                 return Rejection("expired", f"expired {-remaining_s:.3f} s before receipt")
             expires_s = received_s + remaining_s
-    if not disk_touches_rectangle(report.x, report.y, report.radius_m, extent):
+    if report.lat is not None and report.lon is not None:
+        if geo is None:
+            return Rejection("not_georeferenced", "lat/lon given, but the world has no WGS84 frame")
+        zone = geo.zone_to_world(report.lat, report.lon, report.radius_m)
+        x, y, radius = zone.x_m, zone.y_m, zone.radius_m
+    else:
+        assert report.x is not None and report.y is not None
+        x, y, radius = report.x, report.y, report.radius_m
+    if not disk_touches_rectangle(x, y, radius, extent):
         return Rejection("off_terrain", "the disk does not touch the terrain")
     return Threat(
         id=report.id,
-        x_m=report.x,
-        y_m=report.y,
-        radius_m=report.radius_m,
+        x_m=x,
+        y_m=y,
+        radius_m=radius,
         expires_s=expires_s,
         received_s=received_s,
     )

@@ -57,6 +57,9 @@ class AutopilotStatus:
     landed_state: LandedState = LandedState.UNDEFINED
     reboots: int = 0
     custom_mode: int = 0
+    position_disagreement_m: float | None = None
+    """Horizontal distance between the autopilot's global position (GLOBAL_POSITION_INT) and its
+    local position placed on WGS84 through its origin (None: not georeferenced, or no fix)."""
 
 
 class RequestKind(StrEnum):
