@@ -7,10 +7,20 @@ copter mode numbers) map to three behaviours:
 
 - HOLD (PX4 POSCTL, AUTO.LOITER; ArduPilot STABILIZE, LOITER): airborne, a cascaded position
   controller holds the point where the hold began (``v_sp = Kp (p_hold - p)``,
-  ``a_sp = Kv (v_sp - v)``); on the ground it idles.
+  ``a_sp = Kv (v_sp - v)``); landed, it idles.
 - LAND (PX4 AUTO.LAND, ArduPilot LAND): the same horizontally, and a descent at
-  ``land_speed_m_s`` (``a_d = Kv (v_land - v_d)``) until the ground; then it idles.
-- EXTERNAL (PX4 OFFBOARD, ArduPilot GUIDED): follows SET_ATTITUDE_TARGET.
+  ``land_speed_m_s`` under a PI law ``a_d = Kv e + Ki int(e) dt``, ``e = v_land - v_d`` (PX4
+  ``MPC_Z_VEL_I_ACC`` = 2): on the ground the integral winds the thrust down until the land
+  detector says maybe-landed; then it idles.
+- EXTERNAL (PX4 OFFBOARD, ArduPilot GUIDED): follows SET_ATTITUDE_TARGET. ArduPilot applies its
+  angle boost to the thrust (:func:`ardupilot_angle_boost`) and, ``GUID_TIMEOUT`` s after the
+  last target, holds a level attitude and its altitude, not its position: it drifts
+  (``ModeGuided::angle_control_run``).
+
+"Landed" is the land detector's verdict (:mod:`sitl_stub.land_detector`, PX4's or ArduCopter's),
+never the physics' ground contact: it decides EXTENDED_SYS_STATE ``landed_state``, the refusal
+of a disarm in the air and the auto-disarm (PX4 ``COM_DISARM_LAND``, ArduPilot
+``DISARM_DELAY``).
 
 An acceleration setpoint becomes an attitude and a thrust as in eq. 2.3 read backwards: the
 specific force ``f = a - (0, 0, g)`` points along ``-z_body`` and ``u = |f| hover_thrust / g``.
@@ -28,7 +38,20 @@ from enum import Enum, StrEnum
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from sitl_stub.dynamics import FloatArray, QuadState, cross3, quat_mul, quat_yaw_rad
+from sitl_stub.dynamics import (
+    FloatArray,
+    QuadState,
+    cross3,
+    quat_from_yaw,
+    quat_mul,
+    quat_yaw_rad,
+)
+from sitl_stub.land_detector import (
+    ArduCopterLandDetector,
+    LandInputs,
+    Px4LandDetector,
+    Px4LandParams,
+)
 from sitl_stub.params import VehicleParams
 
 ATT_P_1_S = 6.0
@@ -37,6 +60,12 @@ POS_P_1_S = 1.0
 """Position P gain of the hold / land controllers."""
 VEL_P_1_S = 3.0
 """Velocity P gain of the hold / land / climb-rate controllers."""
+LAND_VEL_I_1_S2 = 2.0
+"""Integral gain of the land descent (PX4 MPC_Z_VEL_I_ACC default)."""
+LAND_INTEGRAL_MAX_M_S2 = 9.0
+"""The land integrator's bound (anti-windup), m/s^2."""
+BOOST_MIN_COS = 0.1
+"""ArduCopter's angle boost divides by ``cos(target tilt)`` held to at least this."""
 MAX_HOLD_SPEED_M_S = 3.0
 MAX_TILT_RAD = math.radians(35.0)
 FORCE_MAGIC = 21196
@@ -230,6 +259,24 @@ def attitude_rates(q: FloatArray, q_sp: FloatArray, max_rate_rad_s: float) -> Fl
     return np.clip(2.0 * ATT_P_1_S * sign * err[1:], -max_rate_rad_s, max_rate_rad_s)
 
 
+def tilt_cos(q: FloatArray) -> float:
+    """``cos(roll) cos(pitch)`` of ``q``: the down component of the body z axis,
+    ``R_33 = 1 - 2 (x^2 + y^2)``."""
+    x, y = float(q[1]), float(q[2])
+    return 1.0 - 2.0 * (x * x + y * y)
+
+
+def ardupilot_angle_boost(thrust: float, q: FloatArray, q_target: FloatArray) -> float:
+    """ArduCopter's angle boost (``AC_AttitudeControl_Multi::get_throttle_boosted``, applied by
+    ``set_throttle_out(thrust, true, ...)`` in GUIDED's ``angle_control_run``):
+    ``u_out = u clip(10 cos(tilt), 0, 1) / clip(cos(tilt_target), 0.1, 1)``, where ``tilt`` is
+    the current tilt (the "inverted factor" fades the boost out beyond 84 deg) and
+    ``tilt_target`` the tilt of the attitude target; the motors then hold it to [0, 1]."""
+    inverted = min(max(10.0 * tilt_cos(q), 0.0), 1.0)
+    boost = 1.0 / min(max(tilt_cos(q_target), BOOST_MIN_COS), 1.0)
+    return min(max(thrust * inverted * boost, 0.0), 1.0)
+
+
 def _clip_norm(v: FloatArray, limit: float) -> FloatArray:
     norm = math.hypot(v[0], v[1], v[2])
     return v if norm <= limit else v * (limit / norm)
@@ -266,6 +313,10 @@ class StreamSchedule:
         self._next_s[msg_id] = None
         return True
 
+    def intervals_s(self) -> dict[int, float | None]:
+        """Every stream's current interval (None: disabled), e.g. to check it was restored."""
+        return dict(self._interval_s)
+
     def due(self, t_s: float) -> list[int]:
         """The messages to send now, advancing their next times."""
         out = []
@@ -286,8 +337,10 @@ DEFAULT_STREAMS_S: Mapping[int, float] = {
     mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 1.0 / 30.0,
     mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 1.0 / 50.0,
     mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET: 1.0 / 20.0,
+    mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 1.0,
 }
-"""Default telemetry: HEARTBEAT, SYS_STATUS 1 Hz; position 30 Hz, attitude 50 Hz, target 20 Hz."""
+"""Default telemetry: HEARTBEAT, SYS_STATUS, EXTENDED_SYS_STATE 1 Hz (PX4's and ArduPilot's
+default rate); position 30 Hz, attitude 50 Hz, target 20 Hz."""
 
 GLOBAL_STREAMS_S: Mapping[int, float] = {
     mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 0.1,
@@ -312,6 +365,12 @@ class _Timers:
     airborne_since_arm: bool = False
     hold_target_ned_m: FloatArray | None = None
     hold_yaw_rad: float = 0.0
+    land_integral_m_s2: float = 0.0
+    last_update_s: float | None = None
+    last_thrust: float | None = None
+    level_yaw_rad: float | None = None
+    """ArduPilot GUIDED after GUID_TIMEOUT: the heading it levels at (None: not timed out)."""
+    level_down_m: float = 0.0
     texts: list[tuple[int, str]] = field(default_factory=list)
 
 
@@ -319,8 +378,9 @@ class Autopilot:
     """The autopilot's state machine; see the module docstring for the modes.
 
     Calls return MAV_RESULT codes; refusals are TEMPORARILY_REJECTED (PX4) or FAILED
-    (ArduPilot), like the real ones. ``update(t, state)`` runs the timers (offboard loss,
-    guided timeout, auto-disarm) and the controllers and returns the :class:`Control`.
+    (ArduPilot), like the real ones. ``update(t, state)`` runs the land detector, the timers
+    (offboard loss, guided timeout, auto-disarm) and the controllers and returns the
+    :class:`Control`.
     """
 
     def __init__(self, config: AutopilotConfig, vehicle: VehicleParams) -> None:
@@ -328,23 +388,34 @@ class Autopilot:
         self.vehicle = vehicle
         self.mode = MODES[config.flavour][0]
         self.armed = False
-        self.landed = True
         self.setpoint: Setpoint | None = None
         self.refused_setpoints = 0
         self._timers = _Timers()
+        self._px4_detector = Px4LandDetector()
+        self._ap_detector = ArduCopterLandDetector()
         real, int32 = mavlink.MAV_PARAM_TYPE_REAL32, mavlink.MAV_PARAM_TYPE_INT32
+        defaults = Px4LandParams()
         self.params: dict[str, _Param]
         if config.flavour is Flavour.PX4:
             self.params = {
                 "COM_OF_LOSS_T": _Param(config.offboard_loss_s, real),
                 "COM_DISARM_LAND": _Param(config.disarm_land_s, real),
                 "MPC_LAND_SPEED": _Param(config.land_speed_m_s, real),
+                "MPC_THR_HOVER": _Param(vehicle.hover_thrust, real),
+                "MPC_THR_MIN": _Param(defaults.thr_min, real),
+                "MPC_MANTHR_MIN": _Param(defaults.manthr_min, real),
+                "LNDMC_TRIG_TIME": _Param(defaults.trig_time_s, real),
+                "LNDMC_Z_VEL_MAX": _Param(defaults.z_vel_max_m_s, real),
+                "LNDMC_XY_VEL_MAX": _Param(defaults.xy_vel_max_m_s, real),
+                "LNDMC_ROT_MAX": _Param(defaults.rot_max_deg_s, real),
             }
         else:
             self.params = {
                 "GUID_OPTIONS": _Param(0.0, int32),
+                "GUID_TIMEOUT": _Param(config.guided_timeout_s, real),
                 "DISARM_DELAY": _Param(config.disarm_land_s, int32),
                 "LAND_SPEED": _Param(config.land_speed_m_s * 100.0, int32),
+                "MOT_THST_HOVER": _Param(vehicle.hover_thrust, real),
             }
         self._refused: int = int(
             mavlink.MAV_RESULT_TEMPORARILY_REJECTED
@@ -365,6 +436,42 @@ class Autopilot:
         """MAV_STATE_ACTIVE when armed, else MAV_STATE_STANDBY."""
         return int(mavlink.MAV_STATE_ACTIVE if self.armed else mavlink.MAV_STATE_STANDBY)
 
+    @property
+    def landed(self) -> bool:
+        """The land detector's verdict (PX4 ``landed``, ArduPilot ``land_complete``)."""
+        if self.config.flavour is Flavour.PX4:
+            return self._px4_detector.landed
+        return self._ap_detector.landed
+
+    @property
+    def maybe_landed(self) -> bool:
+        """PX4 ``maybe_landed`` / ArduPilot ``land_complete_maybe`` (also true when landed)."""
+        if self.config.flavour is Flavour.PX4:
+            return self._px4_detector.maybe_landed or self._px4_detector.landed
+        return self._ap_detector.maybe_landed
+
+    @property
+    def landed_state(self) -> int:
+        """EXTENDED_SYS_STATE ``landed_state`` as both autopilots derive it: ON_GROUND when
+        landed, LANDING in the land mode, else IN_AIR (PX4's ``EXTENDED_SYS_STATE.hpp``,
+        ArduCopter's ``GCS_MAVLINK_Copter::landed_state``). TAKEOFF needs a take-off mode
+        (AUTO.TAKEOFF, NAV_TAKEOFF), which the stub does not have."""
+        if self.landed:
+            return int(mavlink.MAV_LANDED_STATE_ON_GROUND)
+        if self.mode.behaviour is Behaviour.LAND:
+            return int(mavlink.MAV_LANDED_STATE_LANDING)
+        return int(mavlink.MAV_LANDED_STATE_IN_AIR)
+
+    @property
+    def hover_thrust(self) -> float:
+        """What the autopilot believes hovers: MPC_THR_HOVER (PX4) or MOT_THST_HOVER."""
+        name = "MPC_THR_HOVER" if self.config.flavour is Flavour.PX4 else "MOT_THST_HOVER"
+        return self.params[name].value
+
+    def param_values(self) -> dict[str, float]:
+        """Every parameter's current value (what PARAM_REQUEST_LIST answers)."""
+        return {name: param.value for name, param in self.params.items()}
+
     def pop_status_texts(self) -> list[tuple[int, str]]:
         """STATUSTEXTs (severity, text) raised since the last call."""
         texts, self._timers.texts = self._timers.texts, []
@@ -374,7 +481,9 @@ class Autopilot:
 
     def arm(self, t_s: float, arm: bool, force: bool) -> int:
         """MAV_CMD_COMPONENT_ARM_DISARM. Arming in the external mode needs a valid stream
-        (PX4); disarming in the air needs ``force``."""
+        (PX4); disarming needs the land detector's consent unless ``force``d: PX4 landed or
+        maybe-landed (``Commander::disarm``: "Disarming denied: not landed"), ArduPilot
+        ``land_complete`` (``AP_Arming_Copter::disarm`` by MAVLink)."""
         if arm == self.armed:
             return int(mavlink.MAV_RESULT_ACCEPTED)
         if arm:
@@ -387,7 +496,12 @@ class Autopilot:
             self._timers.ground_since_s = None
             self._timers.hold_target_ned_m = None
             return int(mavlink.MAV_RESULT_ACCEPTED)
-        if not self.landed and not force:
+        consent = self.maybe_landed if self.config.flavour is Flavour.PX4 else self.landed
+        if not consent and not force:
+            if self.config.flavour is Flavour.PX4:
+                self._timers.texts.append(
+                    (mavlink.MAV_SEVERITY_CRITICAL, "Disarming denied: not landed")
+                )
             return self._refused
         self._disarm("Disarmed by command")
         return int(mavlink.MAV_RESULT_ACCEPTED)
@@ -465,31 +579,78 @@ class Autopilot:
     # --- the loop -------------------------------------------------------------------------
 
     def update(self, t_s: float, state: QuadState) -> Control:
-        """Timers and failsafes, then the control of the current mode."""
-        self.landed = state.on_ground
+        """Land detector, timers and failsafes, then the control of the current mode."""
+        self._detect_landing(t_s, state)
         self._auto_disarm(t_s)
         self._offboard_failsafe(t_s)
+        control = self._control(t_s, state)
+        self._timers.last_thrust = control.thrust_norm
+        self._timers.last_update_s = t_s
+        return control
+
+    # --- internals ------------------------------------------------------------------------
+
+    def _control(self, t_s: float, state: QuadState) -> Control:
         if not self.armed:
-            return Control(0.0, np.zeros(3), state.attitude_q, MASK_IGNORE_ATTITUDE)
-        if not self.landed:
-            self._timers.airborne_since_arm = True
+            return _idle(state)
         behaviour = self.mode.behaviour
         if behaviour is Behaviour.EXTERNAL:
             setpoint = self.setpoint
-            timeout = self.config.guided_timeout_s
+            ardupilot = self.config.flavour is Flavour.ARDUPILOT
+            timeout = (
+                self.params["GUID_TIMEOUT"].value if ardupilot else self.config.guided_timeout_s
+            )
             if setpoint is not None and t_s - setpoint.t_s <= timeout:
                 self._timers.hold_target_ned_m = None
+                self._timers.level_yaw_rad = None
                 return self._follow(setpoint, state)
+            if ardupilot:
+                return self._guided_level(state)
             behaviour = Behaviour.HOLD
-        if self.landed and (behaviour is Behaviour.LAND or self._timers.hold_target_ned_m is None):
-            return Control(0.0, np.zeros(3), state.attitude_q, MASK_IGNORE_ATTITUDE)
-        return self._hold(state, descend=behaviour is Behaviour.LAND)
+        if behaviour is Behaviour.LAND and self.maybe_landed:
+            return _idle(state)
+        if self.landed and self._timers.hold_target_ned_m is None:
+            return _idle(state)
+        return self._hold(t_s, state, descend=behaviour is Behaviour.LAND)
 
-    # --- internals ------------------------------------------------------------------------
+    def _detect_landing(self, t_s: float, state: QuadState) -> None:
+        """Feed the flavour's land detector with the thrust commanded last (the physics'
+        thrust before the first update) and the measured motion."""
+        timers = self._timers
+        behaviour = self.mode.behaviour
+        timed_out = timers.level_yaw_rad is not None
+        inputs = LandInputs(
+            t_s=t_s,
+            armed=self.armed,
+            thrust=timers.last_thrust if timers.last_thrust is not None else state.thrust_norm,
+            velocity_ned_m_s=state.velocity_ned_m_s,
+            body_rates_frd_rad_s=state.body_rates_frd_rad_s,
+            climb_rate_control=behaviour is not Behaviour.EXTERNAL or timed_out,
+            descending=behaviour is Behaviour.LAND,
+        )
+        if self.config.flavour is Flavour.PX4:
+            p = self.params
+            self._px4_detector.update(
+                inputs,
+                Px4LandParams(
+                    thr_hover=p["MPC_THR_HOVER"].value,
+                    thr_min=p["MPC_THR_MIN"].value,
+                    manthr_min=p["MPC_MANTHR_MIN"].value,
+                    trig_time_s=p["LNDMC_TRIG_TIME"].value,
+                    z_vel_max_m_s=p["LNDMC_Z_VEL_MAX"].value,
+                    xy_vel_max_m_s=p["LNDMC_XY_VEL_MAX"].value,
+                    rot_max_deg_s=p["LNDMC_ROT_MAX"].value,
+                ),
+            )
+        else:
+            self._ap_detector.update(inputs, self.hover_thrust)
+        if self.armed and not self.landed:
+            timers.airborne_since_arm = True
 
     def _enter(self, mode: FlightMode) -> None:
         if mode != self.mode:
             self._timers.hold_target_ned_m = None
+            self._timers.land_integral_m_s2 = 0.0
         self.mode = mode
 
     def _disarm(self, reason: str) -> None:
@@ -498,7 +659,8 @@ class Autopilot:
         self._timers.texts.append((mavlink.MAV_SEVERITY_INFO, reason))
 
     def _auto_disarm(self, t_s: float) -> None:
-        """PX4 COM_DISARM_LAND after a landing, COM_DISARM_PRFLT if it never took off."""
+        """PX4 COM_DISARM_LAND (ArduPilot DISARM_DELAY) after the land detector's landing,
+        COM_DISARM_PRFLT if it never took off."""
         if not (self.armed and self.landed):
             self._timers.ground_since_s = None
             return
@@ -527,6 +689,10 @@ class Autopilot:
         )
 
     def _follow(self, setpoint: Setpoint, state: QuadState) -> Control:
+        """OFFBOARD / GUIDED: the setpoint's attitude or rates and its thrust. ArduPilot: with
+        GUID_OPTIONS bit 3 the thrust is thrust, angle-boosted; without it a climb rate; landed,
+        a thrust (climb rate) that is not positive keeps the motors idle and a positive one
+        takes off (``angle_control_run``)."""
         q = state.attitude_q
         max_rate = self.vehicle.max_rate_rad_s
         if setpoint.attitude_q is None:
@@ -534,21 +700,46 @@ class Autopilot:
         else:
             q_sp = setpoint.attitude_q
             rates, mask = attitude_rates(q, q_sp, max_rate), 0
-        thrust = setpoint.thrust
-        guid_options = self.params.get("GUID_OPTIONS")
-        if guid_options is not None and not int(guid_options.value) & GUID_OPTIONS_THRUST_BIT:
-            thrust = self._climb_rate_thrust(setpoint.thrust, state)
+        if self.config.flavour is Flavour.PX4:
+            return Control(setpoint.thrust, rates, q_sp, mask)
+        thrust_is_thrust = int(self.params["GUID_OPTIONS"].value) & GUID_OPTIONS_THRUST_BIT
+        climb_m_s = (2.0 * setpoint.thrust - 1.0) * self.config.max_climb_m_s
+        positive = setpoint.thrust > 0.0 if thrust_is_thrust else climb_m_s > 0.0
+        if self.landed:
+            if not positive:
+                return _idle(state)
+            self._ap_detector.clear()
+        if thrust_is_thrust:
+            thrust = ardupilot_angle_boost(setpoint.thrust, q, q_sp)
+        else:
+            thrust = self._climb_rate_thrust(climb_m_s, state, q_sp)
         return Control(thrust, rates, q_sp, mask)
 
-    def _climb_rate_thrust(self, stick: float, state: QuadState) -> float:
-        """ArduPilot GUIDED: ``thrust`` 0..1 is a climb rate -max..+max (0.5 holds altitude);
-        ``a_d = Kv (v_sp,d - v_d)``, ``u = (g - a_d) hover / (g cos tilt)``."""
+    def _guided_level(self, state: QuadState) -> Control:
+        """ArduPilot GUIDED ``GUID_TIMEOUT`` s after the last target: a level attitude at the
+        heading it had, climb rate zero about the altitude it had (the vertical position
+        controller re-initialised there), no horizontal position hold: wind and momentum move
+        it. Landed, the motors idle."""
+        timers = self._timers
+        if timers.level_yaw_rad is None:
+            timers.level_yaw_rad = quat_yaw_rad(state.attitude_q)
+            timers.level_down_m = float(state.position_ned_m[2])
+        if self.landed:
+            return _idle(state)
+        q_sp = quat_from_yaw(timers.level_yaw_rad)
+        climb_m_s = POS_P_1_S * (float(state.position_ned_m[2]) - timers.level_down_m)
+        rates = attitude_rates(state.attitude_q, q_sp, self.vehicle.max_rate_rad_s)
+        return Control(self._climb_rate_thrust(climb_m_s, state, q_sp), rates, q_sp, 0)
+
+    def _climb_rate_thrust(self, climb_m_s: float, state: QuadState, q_sp: FloatArray) -> float:
+        """ArduPilot's vertical velocity controller: ``a_d = Kv (-climb - v_d)``,
+        ``u = (g - a_d) hover / g``, then the angle boost (AC_PosControl sets the throttle with
+        ``set_throttle_out(u, true, ...)``)."""
         g = self.vehicle.gravity_m_s2
-        climb = (2.0 * stick - 1.0) * self.config.max_climb_m_s
+        climb = min(max(climb_m_s, -self.config.max_climb_m_s), self.config.max_climb_m_s)
         a_down = VEL_P_1_S * (-climb - float(state.velocity_ned_m_s[2]))
-        x, y = float(state.attitude_q[1]), float(state.attitude_q[2])
-        cos_tilt = max(1.0 - 2.0 * (x * x + y * y), 0.5)
-        return min(max((g - a_down) * self.vehicle.hover_thrust / (g * cos_tilt), 0.0), 1.0)
+        level = max((g - a_down) * self.hover_thrust / g, 0.0)
+        return ardupilot_angle_boost(level, state.attitude_q, q_sp)
 
     def _land_speed_m_s(self) -> float:
         """PX4 MPC_LAND_SPEED (m/s) or ArduPilot LAND_SPEED (cm/s)."""
@@ -556,7 +747,7 @@ class Autopilot:
             return self.params["MPC_LAND_SPEED"].value
         return self.params["LAND_SPEED"].value / 100.0
 
-    def _hold(self, state: QuadState, *, descend: bool) -> Control:
+    def _hold(self, t_s: float, state: QuadState, *, descend: bool) -> Control:
         timers = self._timers
         p = state.position_ned_m
         v = state.velocity_ned_m_s
@@ -567,6 +758,19 @@ class Autopilot:
         if descend:
             v_sp[2] = self._land_speed_m_s()
         a_sp = VEL_P_1_S * (v_sp - v)
+        if descend:
+            last = timers.last_update_s
+            dt = min(max(t_s - last, 0.0), 0.1) if last is not None else 0.0
+            integral = timers.land_integral_m_s2 + LAND_VEL_I_1_S2 * float(v_sp[2] - v[2]) * dt
+            timers.land_integral_m_s2 = min(
+                max(integral, -LAND_INTEGRAL_MAX_M_S2), LAND_INTEGRAL_MAX_M_S2
+            )
+            a_sp[2] += timers.land_integral_m_s2
         q_sp, thrust = attitude_thrust_from_accel(a_sp, timers.hold_yaw_rad, self.vehicle)
         rates = attitude_rates(state.attitude_q, q_sp, self.vehicle.max_rate_rad_s)
         return Control(thrust, rates, q_sp, 0)
+
+
+def _idle(state: QuadState) -> Control:
+    """Motors at idle: no thrust, no rates, the current attitude."""
+    return Control(0.0, np.zeros(3), state.attitude_q, MASK_IGNORE_ATTITUDE)

@@ -1,4 +1,10 @@
-"""``sitl-stub``: the simulated quadrotor and its autopilot on a MAVLink UDP endpoint.
+"""``sitl-stub``: the simulated quadrotor and its autopilot on a MAVLink endpoint.
+
+``--mavlink`` takes pymavlink's connection strings: ``udpout:HOST:PORT`` (default, dial the
+service), ``udpin:`` / ``udp:HOST:PORT`` (listen, answer the last sender obeyed),
+``tcpin:HOST:PORT`` (serve one TCP client at a time, as ArduPilot SITL's port 5760 does),
+``tcp:HOST:PORT`` (dial, redial after a close) and serial devices ``/dev/ttyX[,BAUD]`` (raw 8N1,
+default 115200 baud; a pseudo-terminal works too).
 
 Positions are local to the autopilot's origin: ``--start X,Y[,Z]`` in ENU metres (east, north,
 height above the origin; without Z, or with Z below the ground there, it rests on the ground).
@@ -7,7 +13,14 @@ ground under local ``(n, e)`` is ``d = -(H(home + (e, n)) - H(home))``; else the
 ``--origin LAT,LON,ALT_AMSL`` puts the origin on WGS84 (:mod:`sitl_stub.geodesy`): the stub then
 sends GPS_GLOBAL_ORIGIN, HOME_POSITION and GLOBAL_POSITION_INT. A georeferenced terrain (a
 raster with a CRS) needs ``--origin`` instead of ``--home``: its ground under local ``(n, e)`` is
-``d = ALT_AMSL - H(lat, lon)`` at the WGS84 point of ``(n, e)``.
+``d = ALT_AMSL - H(lat, lon)`` at the WGS84 point of ``(n, e)``. ``--ground-offset-m M`` raises
+the true ground M metres above the terrain it is given (both signs; the origin stays on the
+terrain): ``d_true = d - M``, so that a service flying the plain terrain has it wrong by M.
+The autopilot reports its hover thrust ``--hover-thrust`` as MPC_THR_HOVER (PX4) or
+MOT_THST_HOVER (ArduPilot), and its landed state (its own land detector) in EXTENDED_SYS_STATE
+unless ``--no-landed-state``. ``--statustext-log F`` writes every STATUSTEXT it is sent (CSV),
+``--state-log F`` a JSON line of its stream intervals and parameters at start, on each change
+and at exit.
 MAVLink 2 signing: ``--signing-key-file F`` (64 hex digits or 32 raw bytes) or
 ``--signing-key-env VAR`` (64 hex digits) signs everything sent and drops badly signed messages;
 ``--require-signing`` drops unsigned ones too. The key is never printed.
@@ -69,7 +82,24 @@ def dem_ground(dem: DemTerrain, origin: GlobalOrigin) -> GroundFn:
     return ground_down_m
 
 
+def offset_ground(ground: GroundFn, offset_m: float) -> GroundFn:
+    """The ground ``offset_m`` above ``ground`` (NED down: ``d - offset_m``)."""
+    if offset_m == 0.0:
+        return ground
+
+    def ground_down_m(north_m: float, east_m: float) -> float:
+        return ground(north_m, east_m) - offset_m
+
+    return ground_down_m
+
+
 def _ground(args: argparse.Namespace, origin: GlobalOrigin | None) -> GroundFn:
+    if not math.isfinite(args.ground_offset_m):
+        raise StubInputError(f"--ground-offset-m {args.ground_offset_m}: must be finite")
+    return offset_ground(_terrain_ground(args, origin), args.ground_offset_m)
+
+
+def _terrain_ground(args: argparse.Namespace, origin: GlobalOrigin | None) -> GroundFn:
     if args.terrain is None:
         return flat_ground
     terrain = read_terrain(args.terrain)
@@ -91,7 +121,11 @@ def _ground(args: argparse.Namespace, origin: GlobalOrigin | None) -> GroundFn:
 def build_parser() -> argparse.ArgumentParser:
     """The command line (see the module docstring)."""
     p = argparse.ArgumentParser(prog="sitl-stub", description=__doc__.splitlines()[0])
-    p.add_argument("--mavlink", default="udpout:127.0.0.1:14540", help="udpin:/udpout:HOST:PORT")
+    p.add_argument(
+        "--mavlink",
+        default="udpout:127.0.0.1:14540",
+        help="udpin:/udpout:/udp:/tcpin:/tcp:HOST:PORT or /dev/DEVICE[,BAUD]",
+    )
     p.add_argument("--start", default="0,0", help="X,Y[,Z] ENU metres local to the origin")
     p.add_argument(
         "--yaw-deg",
@@ -105,6 +139,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--terrain", type=Path, help=".npy/.npz/.asc/raster; needs --home or --origin")
     p.add_argument("--home", help="X,Y world ENU metres of the origin on the terrain")
     p.add_argument(
+        "--ground-offset-m",
+        type=float,
+        default=0.0,
+        help="the true ground this far above the terrain given (m, either sign)",
+    )
+    p.add_argument(
         "--origin", metavar="LAT,LON,ALT_AMSL", help="the origin on WGS84 (degrees, metres AMSL)"
     )
     p.add_argument("--rate-hz", type=float, default=500.0, help="physics rate (>= 250)")
@@ -112,6 +152,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lockstep", action="store_true", help="advance only on SET_ATTITUDE_TARGET")
     p.add_argument("--lockstep-rate-hz", type=float, default=50.0, help="sim advance per setpoint")
     p.add_argument("--log", type=Path, help="CSV of the true state at 50 Hz")
+    p.add_argument("--statustext-log", type=Path, help="CSV of the STATUSTEXTs received")
+    p.add_argument("--state-log", type=Path, help="JSON lines of stream intervals and parameters")
+    p.add_argument(
+        "--no-landed-state",
+        action="store_true",
+        help="never send EXTENDED_SYS_STATE (an autopilot without a landed state)",
+    )
     p.add_argument("--seed", type=int, default=0, help="seed of the sensor noise")
     p.add_argument("--noise-m", type=float, default=0.0, help="position noise std, metres")
     p.add_argument("--wind", default="0,0,0", help="N,E,D constant wind, m/s")
@@ -167,6 +214,9 @@ def build_link(args: argparse.Namespace) -> SitlLink:
             signing_key=key,
             require_signing=args.require_signing,
             origin=origin,
+            landed_state=not args.no_landed_state,
+            statustext_log=args.statustext_log,
+            state_log=args.state_log,
         )
     except (ValueError, OSError) as err:
         raise StubInputError(str(err)) from None

@@ -1,9 +1,13 @@
-"""The autopilot's MAVLink 2 side: one UDP socket, the sim clock and the I/O loop.
+"""The autopilot's MAVLink 2 side: a transport (:mod:`sitl_stub.transport`: UDP, TCP or a
+serial device), the sim clock and the I/O loop.
 
 Messages are parsed and packed with a ``pymavlink.dialects.v20.common.MAVLink`` instance (no
-global dialect state); garbage is counted (SYS_STATUS ``errors_comm``), never fatal. Only
-messages from the vehicle's own system id (any component) or a ground station (255) are obeyed;
-others are counted (``errors_count2``). Refused setpoints are in ``errors_count1``.
+global dialect state); garbage is counted (SYS_STATUS ``errors_comm``), never fatal. A UDP
+datagram holds whole frames (a tail that ends inside a frame is dropped and counted); on a byte
+stream (TCP, serial) a frame may span reads, and the parser starts afresh on a new TCP
+connection. Only messages from the vehicle's own system id (any component) or a ground station
+(255) are obeyed; others are counted (``errors_count2``). Refused setpoints are in
+``errors_count1``. On ``udpin`` the stub answers the address of the last message it obeyed.
 
 MAVLink 2 signing (``signing_key``, 32 bytes, :mod:`sitl_stub.signing`): everything sent is
 signed; an incoming message with a bad signature (wrong key, tampered, replayed or stale
@@ -15,6 +19,14 @@ A global origin (``origin``, :class:`sitl_stub.geodesy.GlobalOrigin`) adds GPS_G
 HOME_POSITION (both the origin, local position 0) and GLOBAL_POSITION_INT (the local position
 and velocity on WGS84, :meth:`GlobalOrigin.global_from_local`) to the streams, each one also
 sent once on MAV_CMD_REQUEST_MESSAGE (after its COMMAND_ACK), like every other stream.
+EXTENDED_SYS_STATE carries the land detector's ``landed_state`` (``landed_state=False``: never
+sent, and SET_MESSAGE_INTERVAL on it is DENIED, as by an autopilot without it).
+MAV_CMD_GET_MESSAGE_INTERVAL is answered with MESSAGE_INTERVAL (-1: disabled, 0: not a stream).
+
+What the service says and changes can be read back: ``statustext_log`` gets one CSV row per
+STATUSTEXT obeyed (sim time, system, component, severity, text; MAVLink 2 chunks of one ``id``
+joined), ``state_log`` one JSON line with every stream interval (us, -1 disabled) and parameter
+at start, after every accepted SET_MESSAGE_INTERVAL or PARAM_SET, and at exit.
 
 Time: ``speed`` > 0 runs the fixed physics steps against the wall clock scaled by ``speed``
 (1 = real time). Lock-step (``lockstep_rate_hz`` set): physics only advances when told; every
@@ -28,14 +40,11 @@ runs on sim time, so in lock-step it never fires.
 from __future__ import annotations
 
 import csv
-import ipaddress
+import json
 import math
-import select
-import socket
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
 from types import TracebackType
@@ -55,6 +64,7 @@ from sitl_stub.autopilot import (
 from sitl_stub.dynamics import Simulator
 from sitl_stub.geodesy import GlobalOrigin
 from sitl_stub.signing import SignatureCounters, StubSigning, is_refused
+from sitl_stub.transport import Transport, open_transport, parse_url
 
 GCS_SYSTEM_ID = 255
 LOG_RATE_HZ = 50.0
@@ -79,40 +89,20 @@ LOG_COLUMNS = (
     "thrust_cmd",
 )
 """The --log CSV: sim time, mode, armed, true NED state, FRD rates, actual and commanded thrust."""
-
-
-@dataclass(frozen=True)
-class Endpoint:
-    """``udpin:HOST:PORT`` (bind, answer the last sender) or ``udpout:HOST:PORT`` (send there)."""
-
-    listen: bool
-    host: str
-    port: int
-
-
-def parse_url(url: str) -> Endpoint:
-    """Parse a pymavlink-style UDP URL (``udp:`` is ``udpin:``, as in mavutil)."""
-    scheme, _, rest = url.partition(":")
-    host, _, port = rest.rpartition(":")
-    if scheme not in ("udpin", "udpout", "udp") or not host or not port.isdigit():
-        raise ValueError(f"--mavlink: expected udpin:HOST:PORT or udpout:HOST:PORT, got {url!r}")
-    if not 0 < int(port) < 65536:
-        raise ValueError(f"--mavlink: port out of range in {url!r}")
-    return Endpoint(listen=scheme != "udpout", host=host, port=int(port))
-
-
-def _is_loopback(host: str) -> bool:
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return host == "localhost"
+STATUSTEXT_COLUMNS = ("t", "system", "component", "severity", "text")
+"""The --statustext-log CSV."""
+STATUSTEXT_CHUNK = 50
+"""Characters per STATUSTEXT; a longer text comes in chunks of one ``id``."""
+MAX_PENDING_TEXTS = 16
+"""Chunked texts being joined at once (the oldest is dropped beyond)."""
 
 
 class SitlLink:
-    """Runs a :class:`Simulator` and an :class:`Autopilot` behind a MAVLink UDP endpoint.
+    """Runs a :class:`Simulator` and an :class:`Autopilot` behind a MAVLink endpoint.
 
     ``with SitlLink(sim, ap, "udpout:127.0.0.1:14540").start(): ...`` runs it in a thread;
-    ``run()`` blocks in the caller's thread until ``stop()``.
+    ``run()`` blocks in the caller's thread until ``stop()``. ``url`` is any connection string
+    of :func:`sitl_stub.transport.parse_url`.
     """
 
     def __init__(
@@ -129,6 +119,9 @@ class SitlLink:
         signing_key: bytes | None = None,
         require_signing: bool = False,
         origin: GlobalOrigin | None = None,
+        landed_state: bool = True,
+        statustext_log: Path | None = None,
+        state_log: Path | None = None,
     ) -> None:
         if require_signing and signing_key is None:
             raise ValueError("--require-signing needs a signing key")
@@ -144,7 +137,9 @@ class SitlLink:
         self.lockstep_steps = (
             None if lockstep_rate_hz is None else max(1, round(sim.rate_hz / lockstep_rate_hz))
         )
-        streams = DEFAULT_STREAMS_S if origin is None else {**DEFAULT_STREAMS_S, **GLOBAL_STREAMS_S}
+        streams = {**DEFAULT_STREAMS_S, **(GLOBAL_STREAMS_S if origin is not None else {})}
+        if not landed_state:
+            del streams[mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE]
         self.schedule = StreamSchedule(streams)
         self.parse_errors = 0
         self.foreign_messages = 0
@@ -157,7 +152,9 @@ class SitlLink:
         )
         if self._signing is not None:
             self._signing.attach(self._tx, self._rx)
-        self._requested: list[int] = []
+        self._after_ack: list[Callable[[], Any]] = []
+        self._stream_source: Any = None
+        self._pending_texts: dict[tuple[int, int, int], list[str]] = {}
         self._control = Control(0.0, np.zeros(3), sim.state.attitude_q, 128)
         self._stop = threading.Event()
         self._running = False
@@ -165,28 +162,22 @@ class SitlLink:
         self._last_heartbeat_wall = -math.inf
         self._ticks = 0
         self._log_every = max(1, round(sim.rate_hz / LOG_RATE_HZ))
-        self._log_file: IO[str] | None = None
-        self._log: Any = None
-        if log_path is not None:
-            self._log_file = log_path.open("w", newline="")
-            self._log = csv.writer(self._log_file)
-            self._log.writerow(LOG_COLUMNS)
         endpoint = parse_url(url)
-        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self._peer: tuple[str, int] | None = None
-        self._listen = endpoint.listen
-        if endpoint.listen:
-            self._sock.bind((endpoint.host, endpoint.port))
-        else:
-            self._sock.bind(("127.0.0.1" if _is_loopback(endpoint.host) else "", 0))
-            self._peer = (socket.gethostbyname(endpoint.host), endpoint.port)
-        self._sock.setblocking(False)
+        self._files: list[IO[str]] = []
+        self._log = None if log_path is None else self._csv(log_path, LOG_COLUMNS)
+        self._texts = (
+            None if statustext_log is None else self._csv(statustext_log, STATUSTEXT_COLUMNS)
+        )
+        self._state_file = None if state_log is None else self._open(state_log)
+        self._transport: Transport = open_transport(endpoint)
+        self._closed = False
         self._senders: dict[int, Callable[[], Any]] = {
             mavlink.MAVLINK_MSG_ID_HEARTBEAT: self._heartbeat,
             mavlink.MAVLINK_MSG_ID_SYS_STATUS: self._sys_status,
             mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: self._local_position,
             mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: self._attitude,
             mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET: self._attitude_target,
+            mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: self._extended_sys_state,
         }
         if origin is not None:
             self._senders[mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT] = partial(
@@ -198,13 +189,24 @@ class SitlLink:
             self._senders[mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN] = partial(
                 self._gps_global_origin, origin
             )
+        self._write_state("start")
 
     # --- lifecycle ------------------------------------------------------------------------
 
+    def _open(self, path: Path) -> IO[str]:
+        handle = path.open("w", newline="", buffering=1)
+        self._files.append(handle)
+        return handle
+
+    def _csv(self, path: Path, columns: tuple[str, ...]) -> Any:
+        writer = csv.writer(self._open(path))
+        writer.writerow(columns)
+        return writer
+
     @property
     def local_port(self) -> int:
-        """The UDP port this endpoint is bound to."""
-        return int(self._sock.getsockname()[1])
+        """The port this endpoint is bound to (UDP, tcpin; 0 for serial)."""
+        return self._transport.local_port
 
     def start(self) -> SitlLink:
         """Run the loop in a background thread."""
@@ -245,10 +247,13 @@ class SitlLink:
 
     def _close(self) -> None:
         self._running = False
-        self._sock.close()
-        if self._log_file is not None:
-            self._log_file.close()
-            self._log_file = None
+        if self._closed:
+            return
+        self._closed = True
+        self._write_state("stop")
+        self._transport.close()
+        for handle in self._files:
+            handle.close()
 
     def _run_clocked(self) -> None:
         wall0, sim0 = time.monotonic(), self.sim.t_s
@@ -315,23 +320,26 @@ class SitlLink:
         self._rx.expected_length = mavlink.HEADER_LEN_V1 + 2
 
     def _receive(self, timeout_s: float) -> None:
-        readable, _, _ = select.select([self._sock], [], [], timeout_s)
-        while readable and not self._stop.is_set():
-            try:
-                data, addr = self._sock.recvfrom(65535)
-            except OSError:  # nothing left (EAGAIN) or an ICMP error: wait for the next round
+        for data, source in self._transport.read(timeout_s):
+            if self._stop.is_set():
                 return
-            for msg in self._parse(data):
-                self._handle(msg, addr)
+            for msg in self._parse(data, source):
+                self._handle(msg, source)
 
-    def _parse(self, data: bytes) -> list[Any]:
+    def _parse(self, data: bytes, source: Any) -> list[Any]:
+        """The good messages in a datagram, or in a chunk of a byte stream (whose parser starts
+        afresh when the source, a TCP connection, changes)."""
+        stream = self._transport.stream
+        if stream and source != self._stream_source:
+            self._stream_source = source
+            self._drop_buffered()
         try:
             msgs = self._rx.parse_buffer(data) or []
         except Exception:  # pymavlink raises many types on garbage; none may stop the loop
             self.parse_errors += 1
             self._drop_buffered()
             return []
-        if self._rx.buf_len() > 0:  # a datagram ends inside a frame: drop the truncated tail
+        if not stream and self._rx.buf_len() > 0:  # a datagram ends inside a frame
             self.parse_errors += 1
             self._drop_buffered()
         kept = [m for m in msgs if not is_refused(m)]
@@ -339,13 +347,12 @@ class SitlLink:
         self.parse_errors += len(kept) - len(good)
         return good
 
-    def _handle(self, msg: Any, addr: tuple[str, int]) -> None:
+    def _handle(self, msg: Any, source: Any) -> None:
         src = msg.get_srcSystem()
         if src not in (self.system_id, GCS_SYSTEM_ID):
             self.foreign_messages += 1
             return
-        if self._listen:
-            self._peer = addr
+        self._transport.latch(source)
         target = (getattr(msg, "target_system", 0), getattr(msg, "target_component", 0))
         if target[0] not in (0, self.system_id) or target[1] not in (0, self.component_id):
             return
@@ -353,30 +360,22 @@ class SitlLink:
         ap = self.autopilot
         t = self.sim.t_s
         if kind in ("COMMAND_LONG", "COMMAND_INT"):
-            result = self._command(msg)
-            ack = self._tx.command_ack_encode(
-                msg.command, result, target_system=src, target_component=msg.get_srcComponent()
-            )
-            self._send(ack)
-            while self._requested:
-                self._send(self._senders[self._requested.pop(0)]())
+            self._ack(msg.command, self._command(msg), msg)
+            while self._after_ack:
+                self._send(self._after_ack.pop(0)())
         elif kind == "SET_ATTITUDE_TARGET":
             rates = np.array([msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate])
             ap.attitude_target(t, msg.type_mask, np.array(msg.q), rates, msg.thrust)
             for _ in range(self.lockstep_steps or 0):
                 self._tick()
         elif kind == "SET_MODE":
-            result = ap.set_mode(t, msg.base_mode, msg.custom_mode)
-            ack = self._tx.command_ack_encode(
-                mavlink.MAV_CMD_DO_SET_MODE,
-                result,
-                target_system=src,
-                target_component=msg.get_srcComponent(),
+            self._ack(
+                mavlink.MAV_CMD_DO_SET_MODE, ap.set_mode(t, msg.base_mode, msg.custom_mode), msg
             )
-            self._send(ack)
         elif kind == "PARAM_SET":
             if ap.param_set(msg.param_id, msg.param_value):
                 self._send(self._param_value(msg.param_id))
+                self._write_state(f"param {msg.param_id}")
         elif kind == "PARAM_REQUEST_READ":
             names = list(ap.params)
             name = names[msg.param_index] if 0 <= msg.param_index < len(names) else msg.param_id
@@ -385,6 +384,18 @@ class SitlLink:
         elif kind == "PARAM_REQUEST_LIST":
             for name in ap.params:
                 self._send(self._param_value(name))
+        elif kind == "STATUSTEXT":
+            self._statustext(msg)
+
+    def _ack(self, command: int, result: int, msg: Any) -> None:
+        self._send(
+            self._tx.command_ack_encode(
+                command,
+                result,
+                target_system=msg.get_srcSystem(),
+                target_component=msg.get_srcComponent(),
+            )
+        )
 
     def _command(self, msg: Any) -> int:
         cmd = msg.command
@@ -392,28 +403,70 @@ class SitlLink:
         result = self.autopilot.command_long(self.sim.t_s, cmd, params)
         if result is not None:
             return result
+        msg_id = int(msg.param1) if math.isfinite(msg.param1) else -1
         if cmd == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
-            ok = self.schedule.set_interval(int(msg.param1), float(msg.param2))
+            ok = self.schedule.set_interval(msg_id, float(msg.param2))
+            if ok:
+                self._write_state(f"interval {_message_name(msg_id)}")
             return int(mavlink.MAV_RESULT_ACCEPTED if ok else mavlink.MAV_RESULT_DENIED)
+        if cmd == mavlink.MAV_CMD_GET_MESSAGE_INTERVAL:
+            self._after_ack.append(
+                partial(self._tx.message_interval_encode, max(msg_id, 0), self._interval_us(msg_id))
+            )
+            return int(mavlink.MAV_RESULT_ACCEPTED)
         if cmd == mavlink.MAV_CMD_REQUEST_MESSAGE:
-            msg_id = int(msg.param1) if math.isfinite(msg.param1) else -1
             if msg_id not in self._senders:
                 return int(mavlink.MAV_RESULT_DENIED)
-            self._requested.append(msg_id)
+            self._after_ack.append(self._senders[msg_id])
             return int(mavlink.MAV_RESULT_ACCEPTED)
         return int(mavlink.MAV_RESULT_UNSUPPORTED)
+
+    def _interval_us(self, msg_id: int) -> int:
+        """MESSAGE_INTERVAL ``interval_us``: the interval, -1 when disabled, 0 for no stream."""
+        if msg_id not in self.schedule.intervals_s():
+            return 0
+        interval = self.schedule.interval_s(msg_id)
+        return -1 if interval is None else round(interval * 1e6)
+
+    def _statustext(self, msg: Any) -> None:
+        """Log a STATUSTEXT (its chunks joined: a chunk shorter than 50 characters ends it)."""
+        if self._texts is None:
+            return
+        raw = msg.text
+        text = (raw if isinstance(raw, str) else str(raw)).rstrip("\x00")
+        key = (msg.get_srcSystem(), msg.get_srcComponent(), int(getattr(msg, "id", 0)))
+        if key[2] != 0:
+            parts = self._pending_texts.setdefault(key, [])
+            parts.append(text)
+            if len(text) >= STATUSTEXT_CHUNK:
+                while len(self._pending_texts) > MAX_PENDING_TEXTS:
+                    del self._pending_texts[next(iter(self._pending_texts))]
+                return
+            text = "".join(self._pending_texts.pop(key))
+        self._texts.writerow([f"{self.sim.t_s:.3f}", key[0], key[1], int(msg.severity), text])
+
+    def _write_state(self, event: str) -> None:
+        """One JSON line of the stream intervals (us; -1 disabled) and the parameters."""
+        if self._state_file is None:
+            return
+        intervals = {
+            _message_name(msg_id): -1 if interval is None else round(interval * 1e6)
+            for msg_id, interval in self.schedule.intervals_s().items()
+        }
+        line = {
+            "t": round(self.sim.t_s, 4),
+            "event": event,
+            "intervals_us": intervals,
+            "params": self.autopilot.param_values(),
+        }
+        self._state_file.write(json.dumps(line) + "\n")
 
     # --- sending --------------------------------------------------------------------------
 
     def _send(self, msg: Any) -> None:
         if msg.get_msgId() == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
             self._last_heartbeat_wall = time.monotonic()
-        if self._peer is None:
-            return
-        try:
-            self._sock.sendto(msg.pack(self._tx), self._peer)
-        except OSError:
-            return
+        self._transport.write(msg.pack(self._tx))
 
     @property
     def _time_boot_ms(self) -> int:
@@ -475,6 +528,11 @@ class SitlLink:
             c.thrust_norm,
         )
 
+    def _extended_sys_state(self) -> Any:
+        return self._tx.extended_sys_state_encode(
+            mavlink.MAV_VTOL_STATE_UNDEFINED, self.autopilot.landed_state
+        )
+
     def _global_position(self, origin: GlobalOrigin) -> Any:
         state = self.sim.measured()
         p, v = state.position_ned_m, state.velocity_ned_m_s
@@ -515,3 +573,9 @@ class SitlLink:
         return self._tx.param_value_encode(
             name.encode(), param.value, param.param_type, len(names), names.index(name)
         )
+
+
+def _message_name(msg_id: int) -> str:
+    """A message's name (its number when the dialect does not know it)."""
+    cls = mavlink.mavlink_map.get(msg_id)
+    return str(cls.msgname) if cls is not None else str(msg_id)

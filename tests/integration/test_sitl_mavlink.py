@@ -277,14 +277,19 @@ def test_cli_bad_input_exits_2(tmp_path: Any) -> None:
         assert len(proc.stderr.strip().splitlines()) == 1 and "Traceback" not in proc.stderr
 
 
-def test_cli_terrain_start_rests_on_the_terrain() -> None:
+@pytest.mark.parametrize("offset_m", [0.0, 1.0, -1.0])
+def test_cli_terrain_start_rests_on_the_true_ground(offset_m: float) -> None:
+    """The true ground is the terrain plus ``--ground-offset-m``; the origin stays on the
+    terrain at home (so a service reading the plain terrain is wrong by the offset)."""
     argv = ["--mavlink", "udpout:127.0.0.1:9", "--terrain", str(BUNDLED_TERRAIN)]
-    link = build_link(build_parser().parse_args([*argv, "--home", "20,25", "--start", "3,-4"]))
+    argv += ["--home", "20,25", "--start", "3,-4", "--ground-offset-m", str(offset_m)]
+    link = build_link(build_parser().parse_args(argv))
     try:
         terrain = load_terrain(BUNDLED_TERRAIN)
         above_home = float(terrain.height_at(23.0, 21.0) - terrain.height_at(20.0, 25.0))
         n, e, d = link.sim.state.position_ned_m
-        assert (n, e) == (-4.0, 3.0) and d == pytest.approx(-above_home, abs=1e-12)
+        assert (n, e) == (-4.0, 3.0) and d == pytest.approx(-above_home - offset_m, abs=1e-12)
         assert link.sim.state.on_ground
+        assert link.sim.ground_down_m(0.0, 0.0) == pytest.approx(-offset_m, abs=1e-12)
     finally:
         link.stop()

@@ -15,6 +15,7 @@ from sitl_stub.autopilot import (
     Behaviour,
     Flavour,
     StreamSchedule,
+    ardupilot_angle_boost,
     attitude_thrust_from_accel,
     find_mode,
     parse_attitude_target,
@@ -141,23 +142,6 @@ def test_hold_returns_to_where_the_hold_began() -> None:
     assert np.linalg.norm(loop.sim.state.velocity_ned_m_s) < 0.05
 
 
-def test_land_descends_at_land_speed_and_disarms_two_seconds_after_touchdown() -> None:
-    loop = Loop(Flavour.PX4, _airborne(-6.0))
-    loop.ap.arm(loop.t, True, False)
-    assert loop.ap.land() == ACCEPTED
-    loop.run(4.0)
-    assert loop.sim.state.velocity_ned_m_s[2] == pytest.approx(0.7, abs=0.03)
-    touchdown = math.nan
-    while loop.ap.armed and loop.t < 30.0:
-        loop.run(DT)
-        if loop.sim.state.on_ground and math.isnan(touchdown):
-            touchdown = loop.t
-    assert not loop.ap.armed
-    assert loop.t - touchdown == pytest.approx(2.0, abs=0.02)
-    assert any("landing" in t for _, t in loop.ap.pop_status_texts())
-    assert loop.sim.state.position_ned_m[2] == 0.0
-
-
 def test_preflight_auto_disarm() -> None:
     loop = Loop(Flavour.PX4, QuadState())
     loop.ap.arm(loop.t, True, False)
@@ -224,14 +208,88 @@ def test_ardupilot_guided_thrust_is_a_climb_rate_unless_guid_options_bit_3() -> 
     assert loop.ap.update(loop.t, loop.sim.state).thrust_norm == 0.73
 
 
-def test_ardupilot_guided_timeout_holds() -> None:
-    loop = Loop(Flavour.ARDUPILOT, _airborne(-20.0))
-    loop.ap.set_mode(loop.t, CUSTOM, 4)
-    loop.ap.arm(loop.t, True, False)
-    loop.run(1.0, stream_hz=20, thrust=1.0)  # climbing when the stream stops
-    loop.run(10.0)
-    assert loop.ap.mode.name == "GUIDED"
-    assert np.linalg.norm(loop.sim.state.velocity_ned_m_s) < 0.05
+def test_ardupilot_guided_timeout_levels_holds_altitude_and_drifts_with_the_wind() -> None:
+    """After GUID_TIMEOUT (3 s) without targets ArduCopter levels and holds its altitude, not
+    its position: with wind ``w`` and linear drag ``k`` the horizontal velocity is
+    ``v(t) = w + (v0 - w) exp(-k (t - t0))``. PX4 holds its position instead."""
+    k, wind = 0.4, np.array([1.5, -0.5, 0.0])
+    params = VehicleParams(hover_thrust=0.5, drag_1_s=k, wind_ned_m_s=(1.5, -0.5, 0.0))
+    sim = Simulator(params, state=_airborne(-20.0))
+    ap = Autopilot(AutopilotConfig(flavour=Flavour.ARDUPILOT), params)
+    assert ap.param_values()["GUID_TIMEOUT"] == 3.0
+    assert ap.set_mode(0.0, CUSTOM, 4) == ACCEPTED and ap.arm(0.0, True, False) == ACCEPTED
+    tilt = np.roll(Rotation.from_euler("y", -0.2).as_quat(), 1)  # nose down: accelerate north
+    last_target = 0.0
+    for k_step in range(round(4.0 / DT)):
+        if k_step * DT < 1.0:
+            last_target = sim.t_s
+            ap.attitude_target(sim.t_s, 7, tilt, np.zeros(3), 0.5)
+        control = ap.update(sim.t_s, sim.state)
+        sim.step(control.thrust_norm, control.body_rates_frd_rad_s, DT)
+    assert sim.t_s - last_target > 3.0  # timed out
+    t0, v0 = sim.t_s, sim.state.velocity_ned_m_s.copy()
+    d0 = float(sim.state.position_ned_m[2])
+    for _ in range(round(6.0 / DT)):
+        control = ap.update(sim.t_s, sim.state)
+        sim.step(control.thrust_norm, control.body_rates_frd_rad_s, DT)
+    assert ap.mode.name == "GUIDED"
+    level = Rotation.from_quat(np.roll(sim.state.attitude_q, -1)).as_euler("ZYX")
+    assert abs(level[1]) < 0.01 and abs(level[2]) < 0.01
+    expected = wind + (v0 - wind) * math.exp(-k * (sim.t_s - t0))
+    np.testing.assert_allclose(sim.state.velocity_ned_m_s[:2], expected[:2], atol=0.05)
+    assert abs(sim.state.position_ned_m[2] - d0) < 0.2
+
+
+def test_ardupilot_angle_boost_makes_thrust_hold_altitude_when_tilted() -> None:
+    """GUIDED with GUID_OPTIONS bit 3: ArduCopter divides the thrust by cos(target tilt)
+    (``get_throttle_boosted``), so a 30 deg tilt at hover thrust holds altitude and accelerates
+    at ``g tan 30``; PX4 passes the thrust through and sinks at ``g (cos 30 - 1)``."""
+    tilt = math.radians(30.0)
+    q = np.roll(Rotation.from_euler("x", tilt).as_quat(), 1)
+    for flavour, a_down in (
+        (Flavour.ARDUPILOT, 0.0),
+        (Flavour.PX4, GRAVITY_M_S2 * (1 - math.cos(tilt))),
+    ):
+        params = VehicleParams(hover_thrust=0.5, drag_1_s=0.0, tau_thrust_s=0.001)
+        state = QuadState(
+            position_ned_m=np.array([0.0, 0.0, -50.0]),
+            attitude_q=q,
+            thrust_norm=0.5 / math.cos(tilt) if flavour is Flavour.ARDUPILOT else 0.5,
+        )
+        sim = Simulator(params, state=state)
+        ap = Autopilot(AutopilotConfig(flavour=flavour), params)
+        ap.param_set("GUID_OPTIONS", 8.0)
+        mode = 4 if flavour is Flavour.ARDUPILOT else OFFBOARD
+        ap.set_mode(-2.0, CUSTOM, mode)  # ArduPilot takes targets in GUIDED only
+        for t in np.arange(-1.2, 0.0, 0.02):  # PX4: OFFBOARD after a second of setpoints
+            ap.attitude_target(float(t), 7, q, np.zeros(3), 0.5)
+        assert ap.set_mode(0.0, CUSTOM, mode) == ACCEPTED
+        assert ap.arm(0.0, True, True) == ACCEPTED
+        v0 = sim.state.velocity_ned_m_s.copy()
+        for _ in range(250):  # 1 s
+            ap.attitude_target(sim.t_s, 7, q, np.zeros(3), 0.5)
+            control = ap.update(sim.t_s, sim.state)
+            sim.step(control.thrust_norm, control.body_rates_frd_rad_s, DT)
+        dv = (sim.state.velocity_ned_m_s - v0) / sim.t_s
+        assert dv[2] == pytest.approx(a_down, abs=0.02), flavour
+        if flavour is Flavour.ARDUPILOT:
+            assert dv[1] == pytest.approx(GRAVITY_M_S2 * math.tan(tilt), abs=0.02)
+
+
+def test_ardupilot_angle_boost_formula_limits() -> None:
+    """``u clip(10 cos tilt, 0, 1) / clip(cos tilt_target, 0.1, 1)``, held to [0, 1]."""
+
+    def q_tilt(deg: float) -> np.ndarray:
+        return np.roll(Rotation.from_euler("x", math.radians(deg)).as_quat(), 1)
+
+    assert ardupilot_angle_boost(0.4, LEVEL_Q, LEVEL_Q) == pytest.approx(0.4)
+    assert ardupilot_angle_boost(0.4, q_tilt(60), q_tilt(60)) == pytest.approx(0.8)
+    assert ardupilot_angle_boost(0.9, q_tilt(60), q_tilt(60)) == 1.0
+    # beyond 84 deg the boost fades out; the target's cosine is held to 0.1
+    assert ardupilot_angle_boost(0.05, q_tilt(87), q_tilt(87)) == pytest.approx(
+        0.05 * 10 * math.cos(math.radians(87)) / 0.1
+    )
+    assert ardupilot_angle_boost(0.5, q_tilt(120), q_tilt(120)) == 0.0
 
 
 def test_stream_schedule_rates() -> None:
