@@ -169,6 +169,10 @@ class MavlinkConfig(_Section):
     """Drop (and count) every unsigned or wrongly signed incoming message."""
     strict_key_permissions: bool = False
     """Refuse a signing key file its group or others may read or write (default: a warning)."""
+    allow_unsigned_remote: bool = False
+    """Accept a ``url`` that listens beyond loopback or sends to another host without
+    ``require_signing`` (by default refused: anyone on that network could command the vehicle).
+    A serial device counts as local."""
 
 
 class ZenohConfig(_Section):

@@ -1,13 +1,19 @@
 """The SITL stub's pure autopilot and physics as a lock-step plant for the flight director.
 
 Messages cross as bytes, as on the wire: the stub's telemetry (HEARTBEAT, LOCAL_POSITION_NED,
-ATTITUDE_QUATERNION, EXTENDED_SYS_STATE when enabled) is packed with a stub-side pymavlink codec
+ATTITUDE_QUATERNION, and EXTENDED_SYS_STATE at 1 Hz with ``landed_state=True``: the landed state
+of the stub's land detector) is packed with a stub-side pymavlink codec
 and parsed by the service's telemetry reducer (``autopilot_link.apply_message``) and dialect
 (``autopilot_dialect``); the director's setpoints are packed by the service's codec
 (``mavlink_codec.set_attitude_target_rates``) and parsed on the stub side; requests become the
 flavour's COMMAND_LONG (``autopilot_dialect.request_command``) and are obeyed by the stub's
 autopilot (``Autopilot.command_long``). Physics with the autopilot's update at every
 step (250 Hz here), as ``sitl_stub.link`` runs them; telemetry on the stub's own ``StreamSchedule``.
+
+The true ground is the terrain plus ``ground_offset_m`` (either sign; the autopilot's origin stays
+on the terrain at home), so that the director, which flies the plain terrain, has it wrong by that
+much. ``hover_thrust`` is the vehicle's (and the autopilot's MPC_THR_HOVER / MOT_THST_HOVER,
+``plant.autopilot.param_values()``), which may differ from the config's.
 
 Faults a test can inject: ``drop_telemetry_until_s`` / ``drop_setpoints_until_s`` (a link gap in
 one direction or both), ``reboot()`` (the stub restarts: ``time_boot_ms`` goes back),
@@ -80,9 +86,11 @@ class StubPlant:
         offboard_loss_s: float = 1.0,
         ground_offset_m: float = 0.0,
         armed_in_air: bool = False,
+        landed_state: bool = False,
     ) -> None:
         self.setup = setup
         self.flavour = flavour
+        self.landed_state = landed_state
         self.home = setup.home_world_m
         terrain = setup.terrain
         home = self.home
@@ -122,7 +130,10 @@ class StubPlant:
             self.params, state=state, ground_down_m=self._ground_down_m, rate_hz=PHYSICS_RATE_HZ
         )
         self.autopilot = Autopilot(self._config, self.params)
-        self.schedule = StreamSchedule(DEFAULT_STREAMS_S)
+        streams = dict(DEFAULT_STREAMS_S)
+        if not self.landed_state:
+            del streams[mavlink2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE]
+        self.schedule = StreamSchedule(streams)
         for msg_id in (
             mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
             mavlink2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
@@ -170,6 +181,10 @@ class StubPlant:
         if msg_id == mavlink2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION:
             q, w = self.sim.state.attitude_q, self.sim.state.body_rates_frd_rad_s
             return self._tx.attitude_quaternion_encode(boot_ms, *q, *w)
+        if msg_id == mavlink2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
+            return self._tx.extended_sys_state_encode(
+                mavlink2.MAV_VTOL_STATE_UNDEFINED, ap.landed_state
+            )
         return None
 
     def observe(self, t_s: float) -> tuple[VehicleSample | None, AutopilotStatus | None]:
@@ -215,6 +230,11 @@ class StubPlant:
         """The vehicle's true position, world ENU (the oracle of the tests)."""
         n, e, d = self.sim.state.position_ned_m
         return np.array([self.home[0] + e, self.home[1] + n, self.home[2] - d])
+
+    def true_ground_z_m(self) -> float:
+        """The true ground's height under the vehicle, world ENU (terrain + ground offset)."""
+        n, e, _ = self.sim.state.position_ned_m
+        return float(self.home[2]) - self._ground_down_m(float(n), float(e))
 
     def true_velocity_enu_m_s(self) -> np.ndarray:
         """The vehicle's true velocity, world ENU."""

@@ -1,8 +1,10 @@
 """The service's link to its autopilot: newest telemetry, command ACKs, heartbeat out.
 
-A receiver thread parses every datagram; only the autopilot of our own system id (component 1)
-is believed, everything else is counted and dropped. Telemetry older than what we already have
-(reordered datagrams) is dropped; ``time_boot_ms`` going back by more than a second is a reboot.
+A receiver thread parses every message of the endpoint (any transport, see
+:mod:`mission_service.adapters.mavlink_link`); only the autopilot of our own system id
+(component 1) is believed, everything else is counted and dropped. Telemetry older than what we
+already have (reordered datagrams) is dropped; ``time_boot_ms`` going back by more than a second
+is a reboot.
 The control loop reads :meth:`AutopilotLink.snapshot` without blocking.
 """
 
@@ -17,7 +19,7 @@ from typing import Any
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
-from mission_service.adapters.mavlink_udp import UdpMavlink
+from mission_service.adapters.mavlink_link import MavlinkEndpoint
 from mission_service.types import FloatArray
 
 AUTOPILOT_COMPONENT = mavlink2.MAV_COMP_ID_AUTOPILOT1
@@ -73,11 +75,11 @@ class LinkCounters:
 
 
 class AutopilotLink:
-    """Owns a :class:`UdpMavlink`, a receiver thread and the 1 Hz heartbeat."""
+    """Owns a :class:`MavlinkEndpoint`, a receiver thread and the 1 Hz heartbeat."""
 
     def __init__(
         self,
-        endpoint: UdpMavlink,
+        endpoint: MavlinkEndpoint,
         target_system: int,
         clock: Callable[[], float],
         *,
