@@ -11,7 +11,6 @@ import math
 import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
-from scipy.spatial.transform import Rotation
 
 from sitl_stub.autopilot import (
     LAND_VEL_I_1_S2,
@@ -74,7 +73,7 @@ class Loop:
         return self.t - t0
 
     def _ground_contact(self) -> bool:
-        return bool(self.ap._px4_detector.ground_contact)  # noqa: SLF001
+        return bool(self.ap._px4_detector.ground_contact)
 
     def engage(self, thrust: float) -> None:
         """Stream for 1.2 s, then OFFBOARD (PX4) or GUIDED, then arm."""
@@ -236,7 +235,7 @@ def test_px4_resting_on_the_ground_at_high_thrust_is_in_the_air_and_disarm_is_re
     # Below the ground-contact threshold but above MPC_MANTHR_MIN + 0.01: ground contact,
     # still no disarm.
     loop.run(2.0, 0.2)
-    assert loop.ap._px4_detector.ground_contact and not loop.ap.maybe_landed  # noqa: SLF001
+    assert loop.ap._px4_detector.ground_contact and not loop.ap.maybe_landed
     assert loop.ap.arm(loop.t, False, False) != ACCEPTED
     # At idle: maybe-landed one stage later (disarm allowed), landed after another.
     t_maybe = loop.until(lambda: loop.ap.maybe_landed, 5.0, 0.0)
@@ -326,7 +325,7 @@ def test_hover_thrust_parameters_are_the_vehicles_and_move_the_thresholds() -> N
     # ground contact at u <= 0.12 + 0.3 (hover - 0.12): 0.264 at 0.6, 0.174 at 0.3
     px4.engage(0.3)
     px4.run(2.0, 0.2)
-    assert px4.ap.maybe_landed is False and px4._ground_contact() is True  # noqa: SLF001
+    assert px4.ap.maybe_landed is False and px4._ground_contact() is True
     assert px4.ap.param_set("MPC_THR_HOVER", 0.3)
     px4.run(0.1, 0.2)
-    assert px4._ground_contact() is False  # noqa: SLF001
+    assert px4._ground_contact() is False
