@@ -27,8 +27,10 @@ Parsing: each endpoint packs with one ``pymavlink.dialects.v20.common.MAVLink`` 
 with another per byte stream (``robust_parsing``: bad bytes become BAD_DATA, never exceptions).
 A UDP datagram holds whole frames: a tail that ends inside a frame is dropped and counted, not
 joined with the next datagram (which would then be lost with it). TCP and serial are byte
-streams: a frame may span reads, a new connection starts a new parser, and a frame that fails
-its CRC is dropped whole, as the MAVLink C library does.
+streams: a frame may span reads and a new connection starts a new parser. A false start (a
+stray magic byte) makes the parser swallow up to 280 bytes, which then fail their CRC: unlike
+pymavlink and the MAVLink C library, which drop them all, the endpoint parses them again from the
+byte after the false start, so the frames inside are not lost (:func:`parse_stream`).
 
 Checks: a message passes when it is not BAD_DATA, its signature is good where signing applies
 and it comes from ``peer_system`` / ``peer_component`` (our autopilot: the config's system id,
@@ -722,7 +724,9 @@ class MavlinkEndpoint:
                     del self._parsers[oldest]
                 rx = self._parsers[source] = self._new_parser(self._rx)
         try:
-            msgs = rx.parse_buffer(data) or []
+            msgs = (
+                rx.parse_buffer(data) or [] if self._transport.datagram else parse_stream(rx, data)
+            )
         except Exception:  # pymavlink raises bare MAVError and struct errors
             self._parse_resets += 1
             _reset_parser(rx)
@@ -744,6 +748,27 @@ class MavlinkEndpoint:
     def close(self) -> None:
         """Close the socket or device (idempotent)."""
         self._transport.close()
+
+
+RESYNC_REASONS = ("invalid MAVLink CRC", "invalid incompat_flags", "invalid MAVLink message length")
+"""pymavlink's reasons for a frame-sized BAD_DATA that may have begun at a false start."""
+
+
+def parse_stream(rx: Any, data: bytes) -> list[Any]:
+    """Feed a chunk of a byte stream; the messages it completes. A frame-sized BAD_DATA for one
+    of ``RESYNC_REASONS`` (it started at a stray magic byte) is put back but its first byte, so
+    that the real frames it swallowed are parsed."""
+    out: list[Any] = []
+    msg = rx.parse_char(data)
+    while msg is not None:
+        out.append(msg)
+        reason = str(getattr(msg, "reason", ""))
+        if msg.get_type() == "BAD_DATA" and reason.startswith(RESYNC_REASONS):
+            rx.buf = bytearray(msg.data[1:]) + rx.buf[rx.buf_index :]
+            rx.buf_index = 0
+            rx.expected_length = mavlink2.HEADER_LEN_V1 + 2
+        msg = rx.parse_char(b"")
+    return out
 
 
 def _reset_parser(rx: Any) -> None:

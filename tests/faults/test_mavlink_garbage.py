@@ -16,7 +16,8 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
 from mission_service.adapters.autopilot_link import AutopilotLink
-from mission_service.adapters.mavlink_udp import UdpMavlink
+from mission_service.adapters.mavlink_link import MavlinkEndpoint
+from mission_service.config import MavlinkConfig
 from tests.support import wait_for
 
 pytestmark = pytest.mark.timeout(60)
@@ -54,7 +55,7 @@ class Sender:
 
 @pytest.fixture
 def link() -> Iterator[tuple[AutopilotLink, Sender]]:
-    ep = UdpMavlink("udpin:127.0.0.1:0", 1, 191, peer_system=1)
+    ep = MavlinkEndpoint.from_config(MavlinkConfig(url="udpin:127.0.0.1:0"), {})
     lnk = AutopilotLink(ep, 1, time.monotonic)
     autopilot = Sender(ep.local_port, 1, 1)
     lnk.start()
@@ -144,11 +145,14 @@ def test_garbage_and_truncated_frames_are_counted_and_the_link_still_works(
     assert pos is not None and pos[0] == pytest.approx(-2.5)
 
 
-def test_garbage_from_another_port_does_not_divert_the_outgoing_stream(
-    link: tuple[AutopilotLink, Sender],
+@pytest.mark.parametrize(("system", "component"), [(42, 1), (1, 100), (1, 191), (1, 0), (255, 190)])
+def test_garbage_or_a_stranger_from_another_port_does_not_divert_the_outgoing_stream(
+    link: tuple[AutopilotLink, Sender], system: int, component: int
 ) -> None:
+    """Issue 15: a message from any component of our system used to move the reply address,
+    although the link then dropped it as foreign. Only our autopilot (1/1) may."""
     lnk, autopilot = link
-    intruder = Sender(autopilot.port, 42, 1)
+    intruder = Sender(autopilot.port, system, component)
     try:
         intruder.send_raw(b"\xfd" + bytes(40))
         intruder.send(intruder.heartbeat(0))

@@ -22,7 +22,7 @@ from typing import Any
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
-from mission_service.adapters.mavlink_udp import UdpMavlink
+from mission_service.adapters.mavlink_link import MavlinkEndpoint
 from mission_service.adapters.signing import load_key, signing_timestamp
 from mission_service.adapters.zenoh_bus import load_command_hmac_key, load_threat_hmac_key
 from mission_service.config import MavlinkConfig, ZenohConfig
@@ -54,7 +54,7 @@ def _codec(system: int, component: int, key: bytes | None, unix_s: float | None 
     return mav
 
 
-def _collect(ep: UdpMavlink, kind: str, timeout_s: float) -> list[Any]:
+def _collect(ep: MavlinkEndpoint, kind: str, timeout_s: float) -> list[Any]:
     deadline = time.monotonic() + timeout_s
     out: list[Any] = []
     while (left := deadline - time.monotonic()) > 0:
@@ -64,9 +64,9 @@ def _collect(ep: UdpMavlink, kind: str, timeout_s: float) -> list[Any]:
     return out
 
 
-def _service(require: bool = True, key_env: str | None = "FLEET_MAVLINK_KEY") -> UdpMavlink:
+def _service(require: bool = True, key_env: str | None = "FLEET_MAVLINK_KEY") -> MavlinkEndpoint:
     cfg = MavlinkConfig(url="udpin:127.0.0.1:0", signing_key_env=key_env, require_signing=require)
-    return UdpMavlink.from_config(cfg, ENV)
+    return MavlinkEndpoint.from_config(cfg, ENV)
 
 
 class Raw:
@@ -85,14 +85,14 @@ class Raw:
 
 
 @pytest.fixture
-def service() -> Iterator[UdpMavlink]:
+def service() -> Iterator[MavlinkEndpoint]:
     ep = _service()
     yield ep
     ep.close()
 
 
 @pytest.fixture
-def raw(service: UdpMavlink) -> Iterator[Raw]:
+def raw(service: MavlinkEndpoint) -> Iterator[Raw]:
     sender = Raw(service.local_port)
     yield sender
     sender.close()
@@ -109,7 +109,7 @@ def _hb(mav: Any) -> bytes:
 
 
 def test_signed_message_is_accepted_and_our_replies_are_signed(
-    service: UdpMavlink, raw: Raw
+    service: MavlinkEndpoint, raw: Raw
 ) -> None:
     autopilot = _codec(1, 1, KEY)
     raw.send(_hb(autopilot))
@@ -128,7 +128,7 @@ def test_signed_message_is_accepted_and_our_replies_are_signed(
     assert msgs is not None and msgs[0].get_type() == "COMMAND_LONG"
 
 
-def test_unsigned_message_is_dropped_and_counted(service: UdpMavlink, raw: Raw) -> None:
+def test_unsigned_message_is_dropped_and_counted(service: MavlinkEndpoint, raw: Raw) -> None:
     raw.send(_hb(_codec(1, 1, None)))
     assert _collect(service, "HEARTBEAT", 0.5) == []
     c = service.counters
@@ -136,14 +136,14 @@ def test_unsigned_message_is_dropped_and_counted(service: UdpMavlink, raw: Raw) 
     assert not service.has_peer  # an unsigned datagram does not divert the outgoing stream
 
 
-def test_wrong_key_is_dropped_and_counted(service: UdpMavlink, raw: Raw) -> None:
+def test_wrong_key_is_dropped_and_counted(service: MavlinkEndpoint, raw: Raw) -> None:
     raw.send(_hb(_codec(1, 1, OTHER_KEY)))
     assert _collect(service, "HEARTBEAT", 0.5) == []
     assert (service.counters.bad_signature_rejected, service.counters.unsigned_rejected) == (1, 0)
     assert not service.has_peer
 
 
-def test_replayed_frame_is_rejected(service: UdpMavlink, raw: Raw) -> None:
+def test_replayed_frame_is_rejected(service: MavlinkEndpoint, raw: Raw) -> None:
     autopilot = _codec(1, 1, KEY)
     first, second = _hb(autopilot), _hb(autopilot)
     raw.send(first)
@@ -155,7 +155,7 @@ def test_replayed_frame_is_rejected(service: UdpMavlink, raw: Raw) -> None:
     assert len(_collect(service, "HEARTBEAT", 2.0)) == 1
 
 
-def test_new_stream_over_a_minute_old_is_rejected(service: UdpMavlink, raw: Raw) -> None:
+def test_new_stream_over_a_minute_old_is_rejected(service: MavlinkEndpoint, raw: Raw) -> None:
     stale = _codec(1, 1, KEY, unix_s=time.time() - 120.0)
     raw.send(_hb(stale))
     assert _collect(service, "HEARTBEAT", 0.3) == []
@@ -166,7 +166,7 @@ def test_new_stream_over_a_minute_old_is_rejected(service: UdpMavlink, raw: Raw)
 
 
 def test_forged_future_timestamp_does_not_lock_out_the_genuine_sender(
-    service: UdpMavlink, raw: Raw
+    service: MavlinkEndpoint, raw: Raw
 ) -> None:
     autopilot = _codec(1, 1, KEY)
     raw.send(_hb(autopilot))
@@ -212,7 +212,7 @@ def _stub(port: int, key: bytes | None, require: bool) -> SitlLink:
     ).start()
 
 
-def _ack(ep: UdpMavlink, command: int, timeout_s: float) -> Any:
+def _ack(ep: MavlinkEndpoint, command: int, timeout_s: float) -> Any:
     deadline = time.monotonic() + timeout_s
     while (left := deadline - time.monotonic()) > 0:
         for m in ep.receive(min(left, 0.05)):
@@ -221,7 +221,7 @@ def _ack(ep: UdpMavlink, command: int, timeout_s: float) -> Any:
     return None
 
 
-def test_signed_service_and_signed_stub_talk(service: UdpMavlink) -> None:
+def test_signed_service_and_signed_stub_talk(service: MavlinkEndpoint) -> None:
     with _stub(service.local_port, KEY, require=True) as stub:
         assert len(_collect(service, "HEARTBEAT", 3.0)) >= 1
         service.send(service.mav.command_long_encode(1, 1, INTERVAL, 0, 32, 1e5, 0, 0, 0, 0, 0))
@@ -262,7 +262,7 @@ def test_stub_requiring_signing_drops_a_wrong_key() -> None:
     )
 
 
-def test_service_requiring_signing_ignores_an_unsigned_stub(service: UdpMavlink) -> None:
+def test_service_requiring_signing_ignores_an_unsigned_stub(service: MavlinkEndpoint) -> None:
     with _stub(service.local_port, None, require=False):
         assert _collect(service, "HEARTBEAT", 1.5) == []
         assert service.counters.unsigned_rejected >= 1
@@ -321,7 +321,9 @@ def test_missing_file_unset_variable_and_both_set(tmp_path: Path) -> None:
 
 def test_require_signing_without_a_key_is_an_input_error() -> None:
     with pytest.raises(InputError, match="require_signing"):
-        UdpMavlink.from_config(MavlinkConfig(url="udpin:127.0.0.1:0", require_signing=True), {})
+        MavlinkEndpoint.from_config(
+            MavlinkConfig(url="udpin:127.0.0.1:0", require_signing=True), {}
+        )
 
 
 def test_stub_cli_refuses_a_bad_key_in_one_line_without_the_key(tmp_path: Path) -> None:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import csv
+import json
 import os
 import select
 import signal
@@ -22,6 +24,7 @@ from sitl_stub.cli import build_link, build_parser
 from sitl_stub.dynamics import QuadState, Simulator
 from sitl_stub.link import SitlLink
 from sitl_stub.params import VehicleParams
+from tests.support import wait_for
 
 CUSTOM = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
 ARMED = mavlink.MAV_MODE_FLAG_SAFETY_ARMED
@@ -175,6 +178,19 @@ def _rate_hz(gcs: Gcs, kind: str, count: int) -> float:
     return float((count - 1) / ((stamps[-1] - stamps[0]) / 1000.0))
 
 
+def _untimed_rate_hz(gcs: Gcs, kind: str, count: int) -> float:
+    """The rate of a message without ``time_boot_ms``, stamped by the telemetry of its tick."""
+    stamps: list[int] = []
+    now_ms = -1
+    for msg in gcs.messages(30.0):
+        now_ms = getattr(msg, "time_boot_ms", now_ms)
+        if msg.get_type() == kind and now_ms >= 0:
+            stamps.append(now_ms)
+            if len(stamps) == count:
+                break
+    return float((count - 1) / ((stamps[-1] - stamps[0]) / 1000.0))
+
+
 def test_message_intervals_are_honoured(gcs: Gcs) -> None:
     with _stub(gcs, speed=4.0):
         assert _rate_hz(gcs, "LOCAL_POSITION_NED", 31) == pytest.approx(30.0, rel=0.05)
@@ -189,6 +205,100 @@ def test_message_intervals_are_honoured(gcs: Gcs) -> None:
         assert _rate_hz(gcs, "ATTITUDE_QUATERNION", 26) == pytest.approx(50.0, rel=0.05)
         gcs.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 24, 100_000)  # GPS_RAW_INT: no GPS
         assert gcs.ack(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL).result == mavlink.MAV_RESULT_DENIED
+
+
+def test_landed_state_is_a_stream_and_its_interval_can_be_read_back(gcs: Gcs) -> None:
+    with _stub(gcs, speed=4.0):
+        state = gcs.wait("EXTENDED_SYS_STATE")
+        assert state.landed_state == mavlink.MAV_LANDED_STATE_ON_GROUND
+        assert _untimed_rate_hz(gcs, "EXTENDED_SYS_STATE", 3) == pytest.approx(1.0, rel=0.05)
+        gcs.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 245, 100_000)
+        assert gcs.ack(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL).result == mavlink.MAV_RESULT_ACCEPTED
+        assert _untimed_rate_hz(gcs, "EXTENDED_SYS_STATE", 11) == pytest.approx(10.0, rel=0.05)
+        for msg_id, expected in ((245, 100_000), (32, 33_333), (24, 0)):
+            gcs.command(mavlink.MAV_CMD_GET_MESSAGE_INTERVAL, msg_id)
+            assert (
+                gcs.ack(mavlink.MAV_CMD_GET_MESSAGE_INTERVAL).result == mavlink.MAV_RESULT_ACCEPTED
+            )
+            answer = gcs.wait("MESSAGE_INTERVAL", where=lambda m, i=msg_id: m.message_id == i)
+            assert answer.interval_us == expected
+        gcs.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 245, -1)
+        gcs.ack(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL)
+        gcs.command(mavlink.MAV_CMD_GET_MESSAGE_INTERVAL, 245)
+        assert gcs.wait("MESSAGE_INTERVAL").interval_us == -1
+
+
+def test_without_landed_state_there_is_no_extended_sys_state(gcs: Gcs) -> None:
+    with _stub(gcs, speed=4.0, landed_state=False):
+        seen = {m.get_type() for m in gcs.messages(1.0)}  # 4 s of sim time
+        assert "HEARTBEAT" in seen and "EXTENDED_SYS_STATE" not in seen
+        gcs.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 245, 100_000)
+        assert gcs.ack(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL).result == mavlink.MAV_RESULT_DENIED
+
+
+@pytest.mark.parametrize(
+    ("flavour", "name"), [(Flavour.PX4, "MPC_THR_HOVER"), (Flavour.ARDUPILOT, "MOT_THST_HOVER")]
+)
+def test_hover_thrust_parameter_by_name_index_and_list(
+    gcs: Gcs, flavour: Flavour, name: str
+) -> None:
+    params = VehicleParams(hover_thrust=0.37)
+    sim = Simulator(params, state=QuadState())
+    ap = Autopilot(AutopilotConfig(flavour=flavour), params)
+    with SitlLink(sim, ap, f"udpout:127.0.0.1:{gcs.port}", speed=4.0).start():
+        gcs.send(gcs.tx.param_request_read_encode(1, 1, name.encode(), -1))
+        by_name = gcs.wait("PARAM_VALUE", where=lambda m: m.param_id == name)
+        assert by_name.param_value == pytest.approx(0.37)
+        assert by_name.param_type == mavlink.MAV_PARAM_TYPE_REAL32
+        gcs.send(gcs.tx.param_request_read_encode(1, 1, b"", by_name.param_index))
+        assert gcs.wait("PARAM_VALUE").param_id == name
+        gcs.send(gcs.tx.param_request_list_encode(1, 1))
+        listed = [gcs.wait("PARAM_VALUE") for _ in range(by_name.param_count)]
+        assert {m.param_id for m in listed} >= {name} and len(listed) == by_name.param_count
+
+
+def test_statustext_and_state_are_logged(gcs: Gcs, tmp_path: Any) -> None:
+    texts, states = tmp_path / "texts.csv", tmp_path / "state.jsonl"
+    service = mavlink.MAVLink(None, srcSystem=1, srcComponent=191)
+    long_text = "Mission startup: replanned around a zone at (30, 30) r=5, 2 s late"
+    assert len(long_text) > 50
+    with _stub(gcs, speed=4.0, statustext_log=texts, state_log=states) as link:
+        gcs.wait("HEARTBEAT")
+        gcs.send_raw(service.statustext_encode(6, b"Mission startup: started").pack(service))
+        for seq, start in enumerate(range(0, len(long_text), 50)):
+            chunk = long_text[start : start + 50].encode()
+            gcs.send_raw(service.statustext_encode(4, chunk, 7, seq).pack(service))
+        stranger = mavlink.MAVLink(None, srcSystem=9, srcComponent=191)
+        gcs.send_raw(stranger.statustext_encode(2, b"not ours").pack(stranger))
+        gcs.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 32, 20_000)
+        gcs.ack(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL)
+        gcs.send(
+            gcs.tx.param_set_encode(1, 1, b"COM_DISARM_LAND", 5.0, mavlink.MAV_PARAM_TYPE_REAL32)
+        )
+        gcs.wait("PARAM_VALUE")
+        gcs.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 32, 0)
+        gcs.ack(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL)
+        assert wait_for(lambda: link.foreign_messages == 1)
+    with texts.open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert [(r["system"], r["component"], r["severity"], r["text"]) for r in rows] == [
+        ("1", "191", "6", "Mission startup: started"),
+        ("1", "191", "4", long_text),
+    ]
+    lines = [json.loads(line) for line in states.read_text().splitlines()]
+    assert [line["event"] for line in lines] == [
+        "start",
+        "interval LOCAL_POSITION_NED",
+        "param COM_DISARM_LAND",
+        "interval LOCAL_POSITION_NED",
+        "stop",
+    ]
+    assert lines[1]["intervals_us"]["LOCAL_POSITION_NED"] == 20_000
+    assert lines[0]["intervals_us"] == lines[-1]["intervals_us"]  # restored
+    assert (
+        lines[0]["params"]["COM_DISARM_LAND"] == 2.0
+        and lines[-1]["params"]["COM_DISARM_LAND"] == 5.0
+    )
 
 
 def test_garbage_bytes_are_survived_and_counted(gcs: Gcs) -> None:
