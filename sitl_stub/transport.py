@@ -26,6 +26,7 @@ import select
 import socket
 import termios
 import time
+import tty
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -45,11 +46,6 @@ class Endpoint:
     host: str
     port: int
     baud: int = 0
-
-    @property
-    def listen(self) -> bool:
-        """True for the kinds that wait for the peer (udpin, tcpin)."""
-        return self.kind in ("udpin", "tcpin")
 
 
 def parse_url(url: str) -> Endpoint:
@@ -132,9 +128,9 @@ class UdpTransport:
     def __init__(self, endpoint: Endpoint) -> None:
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._peer: tuple[str, int] | None = None
-        self._listen = endpoint.listen
+        self._listen = endpoint.kind == "udpin"
         try:
-            if endpoint.listen:
+            if self._listen:
                 self._sock.bind((endpoint.host, endpoint.port))
             else:
                 self._sock.bind(("127.0.0.1" if is_loopback(endpoint.host) else "", 0))
@@ -298,14 +294,20 @@ class TcpClientTransport(_StreamSocket):
 
 
 class SerialTransport:
-    """A serial device (or pseudo-terminal) in raw 8N1 mode."""
+    """A serial device (or pseudo-terminal) in raw mode (``tty.setraw``: 8 bits, no echo, no
+    line editing or signals), no modem control, ``baud`` both ways. A frame that does not fit
+    in the device's buffer is dropped, as on a saturated radio link."""
 
     stream = True
 
     def __init__(self, endpoint: Endpoint) -> None:
         self._fd = os.open(endpoint.host, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
         try:
-            configure_raw(self._fd, endpoint.baud)
+            tty.setraw(self._fd, termios.TCSANOW)
+            mode = termios.tcgetattr(self._fd)
+            mode[2] |= termios.CLOCAL | termios.CREAD
+            mode[4] = mode[5] = getattr(termios, f"B{endpoint.baud}")
+            termios.tcsetattr(self._fd, termios.TCSANOW, mode)
         except (OSError, termios.error) as err:
             os.close(self._fd)
             raise OSError(f"{endpoint.host}: not a serial device ({err})") from None
@@ -327,18 +329,9 @@ class SerialTransport:
         return [(data, 0)] if data else []
 
     def write(self, data: bytes) -> None:
-        """Write the frame, waiting at most 0.2 s for room in the device's buffer."""
-        view = memoryview(data)
-        deadline = time.monotonic() + 0.2
-        while view:
-            try:
-                view = view[os.write(self._fd, view) :]
-            except BlockingIOError:
-                left = deadline - time.monotonic()
-                if left <= 0 or not select.select([], [self._fd], [], left)[1]:
-                    return
-            except OSError:
-                return
+        """Hand the frame to the device."""
+        with contextlib.suppress(OSError):
+            os.write(self._fd, data)
 
     def latch(self, source: Any) -> None:
         """A cable has one peer: nothing to latch."""
@@ -346,28 +339,3 @@ class SerialTransport:
     def close(self) -> None:
         """Close the device."""
         os.close(self._fd)
-
-
-def configure_raw(fd: int, baud: int) -> None:
-    """Raw 8N1, no flow control, non-blocking reads (VMIN = VTIME = 0), ``baud`` both ways."""
-    iflag, oflag, cflag, lflag, _, _, cc = termios.tcgetattr(fd)
-    iflag &= ~(
-        termios.IGNBRK
-        | termios.BRKINT
-        | termios.PARMRK
-        | termios.ISTRIP
-        | termios.INLCR
-        | termios.IGNCR
-        | termios.ICRNL
-        | termios.IXON
-        | termios.IXOFF
-        | termios.IXANY
-    )
-    oflag &= ~termios.OPOST
-    cflag &= ~(termios.CSIZE | termios.PARENB | termios.CSTOPB | termios.CRTSCTS)
-    cflag |= termios.CS8 | termios.CREAD | termios.CLOCAL
-    lflag &= ~(termios.ECHO | termios.ECHONL | termios.ICANON | termios.ISIG | termios.IEXTEN)
-    cc[termios.VMIN] = 0
-    cc[termios.VTIME] = 0
-    speed = getattr(termios, f"B{baud}")
-    termios.tcsetattr(fd, termios.TCSANOW, [iflag, oflag, cflag, lflag, speed, speed, cc])

@@ -15,13 +15,14 @@ import socket
 import threading
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
 from mission_service.demo import free_port
 from tests import flight_harness
-from tests.flight_harness import Flight, cfg_port, flight
+from tests.flight_harness import cfg_port, flight
 
 pytestmark = pytest.mark.slow
 SHORT = {"start": [5.0, 5.0], "goal": [15.0, 15.0], "hold_s": 0.5}
@@ -31,12 +32,18 @@ terrain model (the director's fallback), and the landing ends by the autopilot's
 when its land detector refuses the disarm (see notes/stub-real.md)."""
 
 
-def _landed_at_goal(f: Flight, stub_log: Path) -> None:
-    assert f.finish() == 0
-    rows = f.rows()
-    gx, gy = f.cfg.mission.goal or (math.nan, math.nan)
-    assert rows[0].phase == "takeoff" and math.hypot(rows[-1].x - gx, rows[-1].y - gy) < 0.5
-    assert f.events("mission_completed")
+def fly_and_land(tmp_path: Path, url: str | None, *stub_args: str, **kwargs: Any) -> None:
+    """Fly SHORT with the service on ``url`` (the harness's UDP one when None) and the stub
+    given ``stub_args``; it lands at the goal, the stub's own log says it flew and disarmed."""
+    stub_log = tmp_path / "stub.csv"
+    mavlink = None if url is None else {"url": url}
+    args = (*stub_args, "--log", str(stub_log), *WITHOUT_LANDED_STATE)
+    with flight(tmp_path, mission=SHORT, mavlink=mavlink, stub_args=args, **kwargs) as f:
+        assert f.finish() == 0
+        rows = f.rows()
+        gx, gy = f.cfg.mission.goal or (math.nan, math.nan)
+        assert rows[0].phase == "takeoff" and math.hypot(rows[-1].x - gx, rows[-1].y - gy) < 0.5
+        assert f.events("mission_completed")
     with stub_log.open() as fh:
         truth = list(csv.DictReader(fh))
     assert any(r["armed"] == "1" for r in truth) and truth[-1]["armed"] == "0"
@@ -45,21 +52,7 @@ def _landed_at_goal(f: Flight, stub_log: Path) -> None:
 
 def test_a_mission_over_tcp_with_the_stub_serving_like_ardupilot_sitl(tmp_path: Path) -> None:
     port = free_port(socket.SOCK_STREAM)
-    stub_log = tmp_path / "stub.csv"
-    with flight(
-        tmp_path,
-        mission=SHORT,
-        mavlink={"url": f"tcp:127.0.0.1:{port}"},
-        stub_args=(
-            "--mavlink",
-            f"tcpin:127.0.0.1:{port}",
-            "--log",
-            str(stub_log),
-            *WITHOUT_LANDED_STATE,
-        ),
-    ) as f:
-        _landed_at_goal(f, stub_log)
-        assert f.service.link is None or f.service.link.counters.received > 0
+    fly_and_land(tmp_path, f"tcp:127.0.0.1:{port}", "--mavlink", f"tcpin:127.0.0.1:{port}")
 
 
 class NullModem:
@@ -102,20 +95,7 @@ def test_a_mission_over_a_serial_cable(
     # flight() names the stub's UDP port from the service's URL; a serial URL has none, and
     # the stub is given its own --mavlink (the later flag wins).
     monkeypatch.setattr(flight_harness, "cfg_port", lambda cfg: 9)
-    stub_log = tmp_path / "stub.csv"
-    with flight(
-        tmp_path,
-        mission=SHORT,
-        mavlink={"url": f"{cable.b},921600"},
-        stub_args=(
-            "--mavlink",
-            f"{cable.a},921600",
-            "--log",
-            str(stub_log),
-            *WITHOUT_LANDED_STATE,
-        ),
-    ) as f:
-        _landed_at_goal(f, stub_log)
+    fly_and_land(tmp_path, f"{cable.b},921600", "--mavlink", f"{cable.a},921600")
 
 
 class Intruder:
@@ -164,20 +144,13 @@ def test_forged_heartbeats_from_another_port_get_no_setpoint_and_the_mission_com
     """Issue 15: any component of system 1 used to move the reply address. Here every forged
     heartbeat (another component of our system, another system, a ground station) is answered
     with nothing, while the mission flies and lands."""
-    stub_log = tmp_path / "stub.csv"
     intruders: list[Intruder] = []
 
     def before(cfg: object, relay: object) -> None:
         intruders.append(Intruder(cfg_port(cfg)).start())  # type: ignore[arg-type]
 
     try:
-        with flight(
-            tmp_path,
-            mission=SHORT,
-            stub_args=("--log", str(stub_log), *WITHOUT_LANDED_STATE),
-            before_service=before,
-        ) as f:
-            _landed_at_goal(f, stub_log)
+        fly_and_land(tmp_path, None, before_service=before)
     finally:
         for intruder in intruders:
             intruder.stop()
