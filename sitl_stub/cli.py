@@ -134,7 +134,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="heading at boot, ENU degrees from east counter-clockwise (NED yaw = 90 - it)",
     )
     p.add_argument("--autopilot", choices=[f.value for f in Flavour], default="px4")
-    p.add_argument("--hover-thrust", type=float, default=0.5)
+    p.add_argument(
+        "--hover-thrust",
+        type=float,
+        default=0.5,
+        help="the vehicle's; reported as MPC_THR_HOVER (PX4) or MOT_THST_HOVER (ArduPilot)",
+    )
     p.add_argument("--offboard-loss-s", type=float, default=1.0, help="PX4 COM_OF_LOSS_T")
     p.add_argument("--terrain", type=Path, help=".npy/.npz/.asc/raster; needs --home or --origin")
     p.add_argument("--home", help="X,Y world ENU metres of the origin on the terrain")

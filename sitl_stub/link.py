@@ -169,7 +169,12 @@ class SitlLink:
             None if statustext_log is None else self._csv(statustext_log, STATUSTEXT_COLUMNS)
         )
         self._state_file = None if state_log is None else self._open(state_log)
-        self._transport: Transport = open_transport(endpoint)
+        try:
+            self._transport: Transport = open_transport(endpoint)
+        except OSError:
+            for handle in self._files:
+                handle.close()
+            raise
         self._closed = False
         self._senders: dict[int, Callable[[], Any]] = {
             mavlink.MAVLINK_MSG_ID_HEARTBEAT: self._heartbeat,
