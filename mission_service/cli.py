@@ -224,7 +224,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from mission_service.mission_setup import load_mission
     from mission_service.service import MissionService, install_signal_handlers
 
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
+    # the log on stdout: stderr carries only the one line that says why the service stopped
+    logging.basicConfig(
+        level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s", stream=sys.stdout
+    )
     setup = load_mission(load_config(Path(args.config)))
     service = MissionService(setup, Path(args.out), stay=args.stay, progress=print)
     install_signal_handlers(service)

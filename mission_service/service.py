@@ -40,6 +40,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 from mission_service.adapters.autopilot_dialect import (
     PositionCheck,
     autopilot_status,
+    compensate_angle_boost,
     outcome,
     request_command,
     vehicle_sample,
@@ -47,7 +48,7 @@ from mission_service.adapters.autopilot_dialect import (
 from mission_service.adapters.autopilot_link import AutopilotLink
 from mission_service.adapters.flight_log import FlightRecorder, check_writable, log_row
 from mission_service.adapters.mavlink_codec import set_attitude_target_rates
-from mission_service.adapters.mavlink_udp import UdpMavlink
+from mission_service.adapters.mavlink_link import MavlinkEndpoint
 from mission_service.adapters.message_auth import RejectionLog
 from mission_service.adapters.systemd import Notifier
 from mission_service.adapters.zenoh_bus import CommandRequest, ZenohBus
@@ -271,6 +272,8 @@ class ControlLoop:
         self.stats.step_us.append(step_us)
         sp = result.setpoint
         if sp is not None:
+            attitude = tick.vehicle.attitude_q if tick.vehicle is not None else None
+            sp = compensate_angle_boost(self.flavour, sp, attitude)
             link = self.link
             link.send(
                 set_attitude_target_rates(link.mav, link.time_boot_ms(), link.target_system, 1, sp)
@@ -364,6 +367,7 @@ class MissionService:
         """Operator commands handed to the director, by command id, with their deadlines."""
         self._next_command_id = STARTUP_COMMAND_ID + 1
         self._missions_made = 0
+        self._endpoint: MavlinkEndpoint | None = None
         self._intervals: dict[int, float | None] = {}
         """The streams start-up changed, with their intervals before (None: unknown)."""
         self._guid_options: float | None = None
@@ -407,7 +411,8 @@ class MissionService:
         the director needs, and (ArduPilot) the thrust option; every change remembered so that
         :meth:`_restore` puts it back on exit."""
         m = self.cfg.mavlink
-        link = AutopilotLink(UdpMavlink.from_config(m), m.system_id, self.clock.monotonic)
+        assert self._endpoint is not None
+        link = AutopilotLink(self._endpoint, m.system_id, self.clock.monotonic)
         link.start()
         self.link = link
         self._say(f"waiting for the autopilot's heartbeat on {m.url}")
@@ -511,7 +516,8 @@ class MissionService:
                 timeout_s=PARAM_TIMEOUT_S,
                 retries=1,
             )
-        self._event_dict("link_restored_to_its_settings", intervals=len(self._intervals))
+        if self._intervals or self._guid_options is not None:
+            self._event_dict("autopilot_settings_restored", intervals=len(self._intervals))
 
     def _warmup(self) -> PlanRequest:
         m = self.cfg.mission
@@ -549,6 +555,7 @@ class MissionService:
 
     def _run(self) -> int:
         check_writable(self.out_dir)  # before anything reaches the autopilot
+        self._endpoint = MavlinkEndpoint.from_config(self.cfg.mavlink)  # a refused URL: exit 2
         self.bus = ZenohBus(
             self.cfg.zenoh,
             self.cfg.vehicle.id,
@@ -1033,6 +1040,8 @@ class MissionService:
             self._restore()
         except Exception:  # a dead link cannot be restored: say so, close the rest
             log.exception("restoring the autopilot's settings failed")
+        if self.link is None and self._endpoint is not None:
+            self._endpoint.close()
         for closer in (self.worker, self.link, self.bus):
             if closer is not None:
                 try:

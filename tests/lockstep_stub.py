@@ -33,6 +33,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from mission_service.adapters.autopilot_dialect import (
     autopilot_status,
+    compensate_angle_boost,
     outcome,
     request_command,
     vehicle_sample,
@@ -195,6 +196,8 @@ class StubPlant:
         sp = result.setpoint
         if sp is None or t_s < self.drop_setpoints_until_s:
             return
+        seen = vehicle_sample(self.telemetry, t_s, self.home)  # as the control loop sends it
+        sp = compensate_angle_boost(self.flavour, sp, None if seen is None else seen.attitude_q)
         msg = set_attitude_target_rates(self._service_tx, int(t_s * 1000), 1, 1, sp)
         for m in self._stub_rx.parse_buffer(msg.pack(self._service_tx)) or []:
             rates = np.array([m.body_roll_rate, m.body_pitch_rate, m.body_yaw_rate])

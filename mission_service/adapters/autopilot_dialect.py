@@ -13,6 +13,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 from pymavlink.dialects.v20 import common as mavlink2
 
@@ -30,7 +31,7 @@ from mission_service.core.vehicle import (
     RequestOutcome,
     VehicleSample,
 )
-from mission_service.types import FloatArray
+from mission_service.types import AttitudeRateSetpoint, FloatArray
 
 PX4_MAIN_MODE_OFFBOARD = 6
 PX4_MAIN_MODE_AUTO = 4
@@ -69,6 +70,29 @@ def request_command(flavour: str, kind: RequestKind) -> tuple[int, tuple[float, 
     if kind is RequestKind.DISARM:
         return mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, (0.0,)
     return mavlink2.MAV_CMD_NAV_LAND, ()
+
+
+ARDUPILOT_BOOST_MIN_COS = 0.1
+"""ArduCopter's angle boost divides by ``cos(tilt)`` held to at least this."""
+
+
+def compensate_angle_boost(
+    flavour: str, sp: AttitudeRateSetpoint, attitude_q: FloatArray | None
+) -> AttitudeRateSetpoint:
+    """The setpoint to send so that the collective thrust that acts is ``sp.thrust_norm``.
+
+    ArduCopter in GUIDED with attitude or rate targets boosts the thrust by ``1 / cos(tilt)``
+    (``AC_AttitudeControl_Multi::get_throttle_boosted``, ``cos`` held to at least 0.1; for rate
+    targets the target tilt is the vehicle's own), while the service's thrust already is the
+    collective one (eq. 2.3): send ``u cos(tilt)`` instead, with ``cos(tilt) = 1 - 2 (x^2 + y^2)``
+    of the attitude quaternion. PX4 applies no boost to SET_ATTITUDE_TARGET thrust.
+    """
+    if flavour != "ardupilot":
+        return sp
+    q = attitude_q if attitude_q is not None else sp.attitude_q
+    cos_tilt = 1.0 - 2.0 * (float(q[1]) ** 2 + float(q[2]) ** 2)
+    scale = min(max(cos_tilt, ARDUPILOT_BOOST_MIN_COS), 1.0)
+    return replace(sp, thrust_norm=sp.thrust_norm * scale)
 
 
 def outcome(result: int | None) -> RequestOutcome:

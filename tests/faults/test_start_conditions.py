@@ -24,13 +24,79 @@ pytestmark = pytest.mark.slow
 SHORT = {"start": [5.0, 5.0], "goal": [25.0, 25.0]}
 
 
-def test_ardupilot_guided_with_confirmed_thrust_option_completes(tmp_path: Path) -> None:
-    with flight(tmp_path, mission=SHORT, mavlink={"autopilot": "ardupilot"}) as f:
+def test_an_ardupilot_found_on_the_link_is_flown_as_it_is_and_left_as_it_was(
+    tmp_path: Path,
+) -> None:
+    """``autopilot = "auto"`` finds ArduPilot in the heartbeat; its MOT_THST_HOVER (0.35, the
+    config says 0.5) is what is flown with; its angle boost is compensated (tracking as good as
+    ever); GUID_OPTIONS and the stream intervals are what they were once the service has gone;
+    the ground station saw the service's STATUSTEXTs."""
+    state_log, texts = tmp_path / "state.jsonl", tmp_path / "texts.csv"
+    stub_args = (
+        "--autopilot",
+        "ardupilot",
+        "--hover-thrust",
+        "0.35",
+        "--state-log",
+        str(state_log),
+        "--statustext-log",
+        str(texts),
+    )
+    with flight(tmp_path, mission=SHORT, stub_args=stub_args) as f:
         code = f.finish()
+        time.sleep(0.5)  # the stub logs what the shutdown restored
     assert code == 0
-    assert f.events("guid_options_set") == [{**f.events("guid_options_set")[0], "value": 8}]
-    assert f.events("guid_options_unconfirmed") == []
-    assert f.summary()["reached_goal"] is True
+    hover = f.events("hover_thrust")
+    assert hover and hover[0]["source"] == "MOT_THST_HOVER"
+    assert hover[0]["value"] == pytest.approx(0.35, abs=1e-6)  # a float32 parameter
+    assert [e["value"] for e in f.events("guid_options_set")] == [8]
+    summary = f.summary()
+    assert summary["reached_goal"] is True
+    assert summary["max_error_m"] <= 0.3, summary["max_error_m"]
+    states = [json.loads(line) for line in state_log.read_text().splitlines()]
+    first, last = states[0], states[-1]
+    assert last["params"]["GUID_OPTIONS"] == first["params"]["GUID_OPTIONS"] == 0
+    assert last["intervals_us"] == first["intervals_us"]
+    assert any(s["intervals_us"] != first["intervals_us"] for s in states)  # it did change them
+    with texts.open() as fh:
+        sent = [row["text"] for row in csv.DictReader(fh)]
+    assert any("mission_started" in t for t in sent) and any("mission_completed" in t for t in sent)
+
+
+def test_a_flavour_that_contradicts_the_heartbeat_exits_2_before_any_command(
+    tmp_path: Path,
+) -> None:
+    cfg = flight_config(free_port(), free_port(socket.SOCK_STREAM), mission=SHORT)
+    config_file = tmp_path / "run.toml"
+    config_file.write_text(
+        f'[mission]\nterrain = "{cfg.mission.terrain}"\n'
+        f'[mavlink]\nurl = "{cfg.mavlink.url}"\nautopilot = "px4"\n'
+        f'[zenoh]\nlisten = ["{cfg.zenoh.listen[0]}"]\n'
+    )
+    stub_log, state_log = tmp_path / "stub.csv", tmp_path / "state.jsonl"
+    args = ("--autopilot", "ardupilot", "--log", str(stub_log), "--state-log", str(state_log))
+    stub = subprocess.Popen(
+        stub_command(cfg, cfg_port(cfg), args, "sitl_stub"),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        cmd = [sys.executable, "-m", "mission_service", "run", "--config", str(config_file)]
+        done = subprocess.run(
+            [*cmd, "--out", str(tmp_path / "out")], capture_output=True, text=True, timeout=60
+        )
+        time.sleep(0.5)
+    finally:
+        stop_process(stub)
+    assert done.returncode == 2, done.stderr
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and "px4" in lines[0] and "ardupilot" in lines[0], done.stderr
+    with stub_log.open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert rows and all(r["armed"] == "0" and r["mode"] == "STABILIZE" for r in rows)
+    states = [json.loads(line) for line in state_log.read_text().splitlines()]
+    assert all(s["params"] == states[0]["params"] for s in states)
+    assert all(s["intervals_us"] == states[0]["intervals_us"] for s in states)
 
 
 @pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGHUP])

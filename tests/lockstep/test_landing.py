@@ -13,9 +13,30 @@ from tests.lockstep_stub import lockstep_flight
 SHORT = {"start": [5.0, 5.0], "goal": [20.0, 20.0]}
 
 
-@pytest.mark.parametrize("offset_m", [-0.8, 0.8])
-def test_the_landing_ends_on_the_real_ground_whatever_the_dem_says(offset_m: float) -> None:
-    f = lockstep_flight(mission=SHORT, ground_offset_m=offset_m)
+@pytest.mark.parametrize(
+    ("offset_m", "flavour", "landed_state"),
+    [
+        (-0.8, "px4", True),
+        (0.8, "px4", True),
+        (-0.8, "px4", False),
+        (0.8, "px4", False),
+        (0.8, "ardupilot", True),
+        (-0.8, "ardupilot", True),
+    ],
+)
+def test_the_landing_ends_on_the_real_ground_whatever_the_dem_says(
+    offset_m: float, flavour: str, landed_state: bool
+) -> None:
+    """With the autopilot's land detector (EXTENDED_SYS_STATE) or without it (then the
+    director's own touchdown detection and the terrain model)."""
+    f = lockstep_flight(
+        mission=SHORT,
+        mavlink={"autopilot": flavour},
+        ground_offset_m=offset_m,
+        landed_state=landed_state,
+    )
+    if flavour == "ardupilot":
+        f.plant.autopilot.params["GUID_OPTIONS"].value = 8.0  # what the service sets at start-up
     f.fly()
     f.until(lambda: f.phase() == "land", 90.0, "the landing")
     t_land = f.run.t_s

@@ -21,7 +21,7 @@ from mission_service.adapters.autopilot_link import (
     Telemetry,
     apply_message,
 )
-from mission_service.adapters.mavlink_udp import UdpMavlink
+from mission_service.adapters.mavlink_link import MavlinkEndpoint
 
 ARM = mavlink2.MAV_CMD_COMPONENT_ARM_DISARM
 ACCEPTED = mavlink2.MAV_RESULT_ACCEPTED
@@ -100,7 +100,7 @@ Policy = Callable[[Any], list[tuple[int, int, int]]]
 class FakeAutopilot:
     """System 1 component 1 on its own socket, answering COMMAND_LONG from a thread."""
 
-    endpoint: UdpMavlink
+    endpoint: MavlinkEndpoint
     policy: Policy = lambda msg: [(ACCEPTED, 1, int(msg.command))]
     commands: list[Any] = field(default_factory=list)
     _stop: threading.Event = field(default_factory=threading.Event)
@@ -144,9 +144,9 @@ def _wait_for(condition: Callable[[], bool], timeout_s: float = 3.0) -> None:
 
 @pytest.fixture
 def rig() -> Iterator[Rig]:
-    service_ep = UdpMavlink("udpin:127.0.0.1:0", 1, 191)
+    service_ep = MavlinkEndpoint("udpin:127.0.0.1:0", 1, 191)
     port = service_ep.local_port
-    ap_ep = UdpMavlink(f"udpout:127.0.0.1:{port}", 1, 1)
+    ap_ep = MavlinkEndpoint(f"udpout:127.0.0.1:{port}", 1, 1)
     link = AutopilotLink(service_ep, 1, time.monotonic)
     autopilot = FakeAutopilot(ap_ep)
     link.start()
@@ -163,8 +163,8 @@ def rig() -> Iterator[Rig]:
 
 def test_foreign_system_and_component_are_counted_not_believed(rig: Rig) -> None:
     intruders = [
-        UdpMavlink(f"udpout:127.0.0.1:{rig.service_port}", 2, 1),  # another vehicle
-        UdpMavlink(f"udpout:127.0.0.1:{rig.service_port}", 1, 100),  # a camera on ours
+        MavlinkEndpoint(f"udpout:127.0.0.1:{rig.service_port}", 2, 1),  # another vehicle
+        MavlinkEndpoint(f"udpout:127.0.0.1:{rig.service_port}", 1, 100),  # a camera on ours
     ]
     try:
         for ep in intruders:
@@ -199,7 +199,7 @@ def test_garbage_is_counted_and_never_crashes(rig: Rig) -> None:
     finally:
         raw.close()
     # The link still works. The codec keeps a truncated frame's bytes across datagrams, so the
-    # first datagram after one can be eaten by it (reported: UdpMavlink should reset its parser
+    # first datagram after one can be eaten by it (reported: MavlinkEndpoint should reset its parser
     # per datagram); the next ones are believed.
     for attempt in range(3):
         rig.autopilot.endpoint.send(_lpn(3000 + attempt, x=-2.5))
