@@ -33,6 +33,9 @@ from mission_service.service import MissionService
 from sitl_stub.relay import UdpRelay
 
 MISSION_TIMEOUT_S = 180.0
+STUB_TEST_ARGS = ("--rate-hz", "250")
+"""The stub's physics at its lowest rate in the real-time tests (RK4 with exact attitude steps,
+as in lock-step): half the CPU of 500 Hz on a 2-core machine running several flights."""
 
 
 def flight_config(
@@ -155,7 +158,11 @@ def flight(
     write_threat_cli_config(config_file, cfg)
     relay = None if relay_seed is None else UdpRelay(cfg_port(cfg), seed=relay_seed).start()
     args = stub_command(
-        cfg, relay.port if relay else cfg_port(cfg), stub_args, stub_module, setup=setup
+        cfg,
+        relay.port if relay else cfg_port(cfg),
+        (*STUB_TEST_ARGS, *stub_args),
+        stub_module,
+        setup=setup,
     )
     stub = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     result: list[int] = []

@@ -38,12 +38,13 @@ GENTLE_SHARE = 0.25
 """Share of the acceleration and jerk limits used by take-off, landing and rebase references."""
 BRAKE_SHARE = 0.5
 """Share of the horizontal acceleration and jerk limits used to brake."""
-TAKEOFF_SPEED_M_S = 1.0
+TAKEOFF_SPEED_M_S = 1.5
+"""PX4's MPC_TKO_SPEED default."""
 LANDING_SPEED_M_S = 0.5
 """Descent rate of the landing, down to the touchdown (at most 1 m/s, INTERFACE.md)."""
 LANDING_DEPTH_M = 5.0
 """The descent ends this far below the terrain model (the ground stops it long before)."""
-REBASE_SPEED_M_S = 1.0
+REBASE_SPEED_M_S = 1.5
 REBASE_FLOOR_MARGIN_M = 0.1
 """After a gap the vehicle climbs back to the floor plus this (the floor taken this much wider
 than the tracking bound), so that the next reference's floor slack never kicks it upward."""

@@ -15,7 +15,7 @@ from sitl_stub.relay import Impairment
 from tests.flight_harness import flight
 
 pytestmark = pytest.mark.slow
-SHORT = {"start": [5.0, 5.0], "goal": [30.0, 30.0]}
+SHORT = {"start": [5.0, 5.0], "goal": [20.0, 20.0], "hold_s": 0.5}
 
 
 def _max_error_m(f: Any) -> float:

@@ -19,7 +19,7 @@ import pytest
 from tests.flight_harness import flight
 
 pytestmark = pytest.mark.slow
-SHORT = {"start": [5.0, 5.0], "goal": [30.0, 30.0]}
+SHORT = {"start": [5.0, 5.0], "goal": [26.0, 26.0], "hold_s": 0.5}
 
 
 def _stub_modes(path: Path) -> list[tuple[float, str]]:

@@ -41,7 +41,8 @@ def _report_until_applied(f: Flight, endpoint: str, threat: dict[str, float | st
 
 def test_threats_flow_once_the_peer_is_back_and_after_it_restarts(tmp_path: Path) -> None:
     endpoint = f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
-    with flight(tmp_path, zenoh={"connect": [endpoint]}) as f:
+    mission = {"start": [5.0, 5.0], "goal": [30.0, 30.0], "hold_s": 0.5}
+    with flight(tmp_path, mission=mission, zenoh={"connect": [endpoint]}) as f:
         f.wait_until("tracking", lambda: f.progress() > 0.15)
         # The first peer appears: its report reaches the service through the service's own
         # connect retries; then it leaves.

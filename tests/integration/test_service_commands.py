@@ -20,7 +20,14 @@ import pytest
 
 from mission_service.adapters.flight_log import read_flight_log
 from mission_service.demo import free_port, stop_process
-from tests.flight_harness import Flight, cfg_port, flight, flight_config, stub_command
+from tests.flight_harness import (
+    STUB_TEST_ARGS,
+    Flight,
+    cfg_port,
+    flight,
+    flight_config,
+    stub_command,
+)
 
 pytestmark = pytest.mark.slow
 SHORT = {"start": [5.0, 5.0], "goal": [15.0, 15.0]}
@@ -116,13 +123,13 @@ def _wait_line(proc: subprocess.Popen[str], text: str, timeout_s: float) -> None
 
 
 def test_a_restart_against_an_airborne_vehicle(tmp_path: Path) -> None:
-    """SIGKILL mid-flight: the stub's offboard-loss failsafe lands it (AUTO.LAND, from 10 m so
+    """SIGKILL mid-flight: the stub's offboard-loss failsafe lands it (AUTO.LAND, from 7 m so
     that it is still in the air for the restarts); a plain restart exits 3 and leaves that mode
     alone; with take_over_airborne it holds where it is and then completes the mission."""
     cfg = flight_config(free_port(), free_port(socket.SOCK_STREAM), mission=SHORT)
     base = (
         f'[mission]\nterrain = "{cfg.mission.terrain}"\nstart = [5.0, 5.0]\ngoal = [15.0, 15.0]\n'
-        "clearance_m = 10.0\n"
+        "clearance_m = 7.0\n"
         f'[mavlink]\nurl = "{cfg.mavlink.url}"\n'
     )
     zenoh_section = f'[zenoh]\nlisten = ["{cfg.zenoh.listen[0]}"]\n'
@@ -132,7 +139,7 @@ def test_a_restart_against_an_airborne_vehicle(tmp_path: Path) -> None:
     takeover.write_text(base + "take_over_airborne = true\n" + zenoh_section)
     stub_log = tmp_path / "stub.csv"
     stub = subprocess.Popen(
-        stub_command(cfg, cfg_port(cfg), ("--log", str(stub_log)), "sitl_stub"),
+        stub_command(cfg, cfg_port(cfg), (*STUB_TEST_ARGS, "--log", str(stub_log)), "sitl_stub"),
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
     )

@@ -24,7 +24,7 @@ from mission_service.core.terrain import Terrain
 from tests.flight_harness import Flight, flight
 
 pytestmark = pytest.mark.slow
-SHORT = {"start": [5.0, 5.0], "goal": [30.0, 30.0]}
+SHORT = {"start": [5.0, 5.0], "goal": [24.0, 24.0], "hold_s": 1.0}
 
 
 def _tracked(rows: list[LogRow]) -> list[LogRow]:
