@@ -6,8 +6,25 @@ numbered ``i = iy * nx + ix`` (eq. 6.1 with rows of ``nx`` cells). Each node see
 
     ``C_ij = |n_i - n_j| * (1 + alpha * (h_i + h_j) / 2)``
 
-with ``|.|`` the 3-D distance and ``h = z - min valid z`` the relative height. The minimum-cost
-path is found exactly with Dijkstra's algorithm (scipy's compiled ``csgraph.dijkstra``).
+with ``|.|`` the 3-D distance and ``h = z - min valid z >= 0`` the relative height.
+
+The graph is implicit: the planner keeps one byte per cell whose bit ``k`` says that the edge to
+neighbour slot ``k`` exists, and the search computes ``C_ij`` from the heights when it relaxes the
+edge. The minimum-cost path is found exactly by A* (compiled with numba, a binary heap) with the
+heuristic
+
+    ``H(v) = (1 - 1e-9) * sqrt(L(v)^2 + (z_v - z_goal)^2)``,
+    ``L(v) = m * sqrt(dx^2 + dy^2) + (a - m) * dx + (b - m) * dy``, ``m = min(a, b)``,
+
+``a = |ix_v - ix_goal|`` and ``b = |iy_v - iy_goal|``: ``L`` is the shortest horizontal length of
+any 8-neighbour path to the goal (every diagonal replaces one x and one y step), and by
+Minkowski's inequality ``sum_e sqrt(l_e^2 + dz_e^2) >= sqrt((sum l_e)^2 + (sum |dz_e|)^2)``, so
+the 3-D length of any path is at least ``sqrt(L^2 + dz^2)``; its cost is no less, as the factor
+``1 + alpha (h_i + h_j) / 2 >= 1``. ``H`` is consistent (``H(u) <= C_uv + H(v)``: ``L`` and
+``|dz|`` obey the triangle inequality and ``sqrt(L_uv^2 + dz_uv^2)`` is the edge's length), and
+the factor ``1 - 1e-9`` keeps it so by a margin far above the rounding of the sums, so the first
+time the goal leaves the heap its distance is the optimum. A node leaves the heap at most once
+(lazy deletion: stale entries are skipped).
 
 Removed nodes:
 
@@ -17,39 +34,35 @@ Removed nodes:
   removes the edge too). A block is tested by its footprint only, whatever its height: the
   path flies at terrain + clearance and must never be above a building.
 * no-fly zones remove every node whose horizontal distance to the centre is ``< radius_m``
-  (thesis 6.3: "setting its cost to inf"). They change per query, so the CSR graph is built once
-  and a query with zones copies only the weight array and sets the *outgoing* weights of the
-  zone-removed nodes to ``inf``. The masked graph is directed: a removed node keeps its incoming
-  edges, but no path can leave it, so it is never inside a path; a path never ends on one either
-  (snapping refuses or skips removed nodes).
+  (thesis 6.3: "setting its cost to inf"). They change per query: the search is given the
+  query's removed-node mask (one byte per cell) and never enters a removed node; nothing of the
+  graph is copied.
 
-scipy csgraph semantics relied on (scipy >= 1.11, tested in ``tests/unit/test_grid_planner.py``):
-for a CSR input every stored entry is an edge, explicit zeros included (no weight here is zero,
-as every edge has a horizontal length), and an edge of weight ``inf`` never improves a distance,
-so it is never used; CSR ``indices``/``indptr`` of dtype int32 are used without a copy; with
-``limit=L`` every node at distance ``<= L`` gets its exact distance and the others ``inf``.
-
-Search bound: when the straight grid line from start to goal (``max(|dix|, |diy|)`` 8-neighbour
-steps) avoids every removed node and missing edge, its cost ``U`` bounds the optimum, so the
-search runs with ``limit = U * (1 + 1e-9)`` and skips the nodes farther than ``U``.
+Memory per cell: 3 bytes kept by the planner (edge bits, removed and building masks) beside the
+terrain, and 11 bytes during a query (its mask, the float64 distance, the arrival slot, the
+closed flag) plus the heap. The scipy CSR of the same graph (``graph``: float64 weights, int32
+indices, about 100 bytes per cell) is built only when asked for.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
-from typing import Literal
+from collections.abc import Callable, Sequence
+from typing import Literal, TypeVar, cast
 
+import numba
 import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
-from scipy.sparse.csgraph import dijkstra
 
 from mission_service.core.terrain import Terrain
 from mission_service.errors import InputError, NoPathError
 from mission_service.types import Block, FloatArray, IntArray, NoFlyZone, PlannedPath
 
 BoolGrid = NDArray[np.bool_]
+ByteArray = NDArray[np.uint8]
+Int8Array = NDArray[np.int8]
+_F = TypeVar("_F", bound=Callable[..., object])
 
 # Neighbour slots (ox, oy) in ascending order of node offset oy * nx + ox, so that every CSR row
 # has sorted column indices. Slot k and slot 7 - k are opposite directions.
@@ -64,7 +77,18 @@ _SLOTS: tuple[tuple[int, int], ...] = (
     (1, 1),
 )
 _FORWARD_SLOTS = (4, 5, 6, 7)
-_LIMIT_SLACK = 1e-9
+_SLOT_X = np.array([ox for ox, _ in _SLOTS], dtype=np.int64)
+_SLOT_Y = np.array([oy for _, oy in _SLOTS], dtype=np.int64)
+_POPCOUNT = np.array([bin(b).count("1") for b in range(256)], dtype=np.int32)
+_HEURISTIC_SHRINK = 1.0 - 1e-9
+_HEAP_START = 1024
+_START_MARK = 255
+_CSR_MAX_EDGES = np.iinfo(np.int32).max
+
+
+def _compiled(fn: _F) -> _F:
+    """numba's ``njit`` (cached on disk, the GIL released), typed as the function it compiles."""
+    return cast(_F, numba.njit(cache=True, nogil=True)(fn))
 
 
 def edge_cost(
@@ -78,10 +102,151 @@ def edge_cost(
     """``C_ij = sqrt(dxy^2 + (z_b - z_a)^2) * (1 + alpha * (h_a + h_b) / 2)`` (eq. 6.3).
 
     Symmetric to the last bit (``(z_b - z_a)^2 == (z_a - z_b)^2``, ``h_a + h_b == h_b + h_a``),
-    so both directions of an edge carry the same weight.
+    so both directions of an edge carry the same weight; :func:`_edge_weight` is the same
+    expression, operation for operation, in the compiled search.
     """
     length = np.sqrt(dxy_sq_m2 + (z_b_m - z_a_m) ** 2)
     return np.asarray(length * (1.0 + alpha * (h_a_m + h_b_m) / 2.0), dtype=np.float64)
+
+
+@_compiled
+def _edge_weight(
+    dxy_sq_m2: float, z_a_m: float, z_b_m: float, z_min_m: float, alpha: float
+) -> float:
+    """:func:`edge_cost` of one edge, with ``h = z - z_min`` (compiled)."""
+    length = math.sqrt(dxy_sq_m2 + (z_b_m - z_a_m) ** 2)
+    return length * (1.0 + alpha * ((z_a_m - z_min_m) + (z_b_m - z_min_m)) / 2.0)
+
+
+@_compiled
+def _astar(
+    z_m: FloatArray,
+    z_min_m: float,
+    alpha: float,
+    edge_bits: ByteArray,
+    closed: BoolGrid,
+    nx: int,
+    dx_m: float,
+    dy_m: float,
+    start: int,
+    goal: int,
+) -> IntArray:
+    """The nodes of a minimum-cost path ``start -> goal`` (empty if none), flat arrays (compiled).
+
+    A* with the heuristic of the module docstring. ``closed`` enters as the removed-node mask
+    and is consumed (a removed node is never entered, as if closed). Per node: ``g`` (float64)
+    and the arrival slot + 1 (0: not reached, 255: the start), both zero-initialised so that
+    the pages of nodes never reached are never touched; a binary min-heap of ``(g + H, node)``
+    entries, grown by doubling, with lazy deletion; the goal's first pop ends the search.
+    """
+    n = z_m.size
+    step_sq = np.empty(8, dtype=np.float64)
+    offset = np.empty(8, dtype=np.int64)
+    for k in range(8):
+        ddx, ddy = _SLOT_X[k] * dx_m, _SLOT_Y[k] * dy_m
+        step_sq[k] = ddx * ddx + ddy * ddy
+        offset[k] = _SLOT_Y[k] * nx + _SLOT_X[k]
+    diag_m = math.sqrt(dx_m * dx_m + dy_m * dy_m)
+    gx, gy, z_goal = goal % nx, goal // nx, z_m[goal]
+    dist = np.zeros(n, dtype=np.float64)
+    arrival = np.zeros(n, dtype=np.uint8)
+    keys = np.empty(_HEAP_START, dtype=np.float64)
+    nodes = np.empty(_HEAP_START, dtype=np.int64)
+    arrival[start] = _START_MARK
+    keys[0], nodes[0], size = 0.0, start, 1
+    while size > 0:
+        # pop the smallest key: the last entry sifts down from the root
+        u = nodes[0]
+        size -= 1
+        key, node, i = keys[size], nodes[size], 0
+        while True:
+            child = 2 * i + 1
+            if child >= size:
+                break
+            if child + 1 < size and keys[child + 1] < keys[child]:
+                child += 1
+            if key <= keys[child]:
+                break
+            keys[i], nodes[i] = keys[child], nodes[child]
+            i = child
+        keys[i], nodes[i] = key, node
+        if closed[u]:
+            continue
+        closed[u] = True
+        if u == goal:
+            break
+        ux, uy, z_u, g_u, bits = u % nx, u // nx, z_m[u], dist[u], edge_bits[u]
+        for k in range(8):
+            if not (bits >> k) & 1:
+                continue
+            v = u + offset[k]
+            if closed[v]:
+                continue
+            z_v = z_m[v]
+            g_v = g_u + _edge_weight(step_sq[k], z_u, z_v, z_min_m, alpha)
+            if arrival[v] != 0 and g_v >= dist[v]:
+                continue
+            dist[v] = g_v
+            arrival[v] = k + 1
+            a, b = abs(ux + _SLOT_X[k] - gx), abs(uy + _SLOT_Y[k] - gy)
+            m = min(a, b)
+            flat_m = m * diag_m + (a - m) * dx_m + (b - m) * dy_m
+            dz_m = z_v - z_goal
+            key = g_v + _HEURISTIC_SHRINK * math.sqrt(flat_m * flat_m + dz_m * dz_m)
+            # push: grow by doubling, then sift up from the end
+            if size == keys.size:
+                keys = np.concatenate((keys, np.empty(size, dtype=np.float64)))
+                nodes = np.concatenate((nodes, np.empty(size, dtype=np.int64)))
+            i = size
+            size += 1
+            while i > 0:
+                parent = (i - 1) >> 1
+                if keys[parent] <= key:
+                    break
+                keys[i], nodes[i] = keys[parent], nodes[parent]
+                i = parent
+            keys[i], nodes[i] = key, v
+    if not closed[goal]:
+        return np.empty(0, dtype=np.int64)
+    count = 1
+    v = goal
+    while v != start:
+        v -= offset[arrival[v] - 1]
+        count += 1
+    path = np.empty(count, dtype=np.int64)
+    v = goal
+    for i in range(count - 1, -1, -1):
+        path[i] = v
+        if i > 0:
+            v -= offset[arrival[v] - 1]
+    return path
+
+
+@_compiled
+def _csr_fill(
+    z_m: FloatArray,
+    z_min_m: float,
+    alpha: float,
+    edge_bits: ByteArray,
+    nx: int,
+    dx_m: float,
+    dy_m: float,
+    indptr: NDArray[np.int32],
+) -> tuple[FloatArray, NDArray[np.int32]]:
+    """The CSR weights and column indices of the edges in ``edge_bits`` (rows sorted; compiled)."""
+    data = np.empty(indptr[-1], dtype=np.float64)
+    indices = np.empty(indptr[-1], dtype=np.int32)
+    for u in range(z_m.size):
+        p = indptr[u]
+        bits = edge_bits[u]
+        for k in range(8):
+            if (bits >> k) & 1:
+                ddx, ddy = _SLOT_X[k] * dx_m, _SLOT_Y[k] * dy_m
+                v = u + _SLOT_Y[k] * nx + _SLOT_X[k]
+                data[p] = _edge_weight(ddx * ddx + ddy * ddy, z_m[u], z_m[v], z_min_m, alpha)
+                indices[p] = v
+                p += 1
+    return data, indices
 
 
 def _window(lo: float, hi: float, origin: float, step: float, n: int) -> tuple[int, int]:
@@ -115,7 +280,8 @@ def _segments_hit_box(
 class GridPlanner:
     """Exact minimum-cost paths on the terrain's 8-neighbour graph (eq. 6.1-6.3).
 
-    The graph is built once (vectorised numpy, int32 CSR); :meth:`plan` is pure and re-entrant.
+    The edge bits are built once (vectorised numpy); :meth:`plan` is pure and re-entrant, and
+    its compiled search releases the GIL.
     """
 
     def __init__(self, terrain: Terrain, alpha: float, blocks: Sequence[Block] = ()) -> None:
@@ -128,8 +294,8 @@ class GridPlanner:
         xs, ys = terrain.cell_centre_m(np.arange(nx), np.arange(ny))
         self._xs_m: FloatArray = xs
         self._ys_m: FloatArray = ys
-        self._z_m: FloatArray = np.where(terrain.valid, terrain.heights_m, 0.0)
-        self._h_m: FloatArray = np.where(terrain.valid, terrain.relative_heights_m(), 0.0)
+        self._z_m: FloatArray = np.ascontiguousarray(terrain.heights_m).reshape(-1)
+        self._z_min_m = terrain.min_height_m
         in_building = np.zeros((ny, nx), dtype=bool)
         for block in self._blocks:
             ix0, ix1 = _window(block.xmin_m, block.xmax_m, terrain.origin_x_m, terrain.dx_m, nx)
@@ -143,7 +309,8 @@ class GridPlanner:
             )
         self._in_building: BoolGrid = in_building
         self._static_removed: BoolGrid = ~terrain.valid | in_building
-        self._graph = self._build_graph()
+        self._edge_bits: ByteArray = self._build_edge_bits()
+        self._graph: sp.csr_matrix | None = None
 
     @property
     def terrain(self) -> Terrain:
@@ -157,15 +324,21 @@ class GridPlanner:
 
     @property
     def graph(self) -> sp.csr_matrix:
-        """The full graph (no-data cells and buildings removed, no no-fly zone), ``N x N`` CSR."""
+        """The full graph (no-data cells and buildings removed, no no-fly zone), ``N x N`` CSR.
+
+        Built on first use (float64 weights of eq. 6.3, int32 indices, rows sorted), for scipy's
+        ``csgraph``; the planner's own search does not need it.
+        """
+        if self._graph is None:
+            self._graph = self._build_graph()
         return self._graph
 
-    def _build_graph(self) -> sp.csr_matrix:
+    def _build_edge_bits(self) -> ByteArray:
+        """``[iy * nx + ix]`` bit ``k`` set where the edge to neighbour slot ``k`` exists."""
         t = self._terrain
         nx, ny = t.nx, t.ny
-        n = nx * ny
         keep = ~self._static_removed
-        weights = np.full((ny, nx, 8), np.inf)
+        bits = np.zeros((ny, nx), dtype=np.uint8)
         for slot in _FORWARD_SLOTS:
             ox, oy = _SLOTS[slot]
             # sources a = [iy, ix] over the window whose neighbour b = a + (ox, oy) is in the grid
@@ -183,24 +356,25 @@ class GridPlanner:
                     continue
                 xa, ya = np.broadcast_arrays(self._xs_m[None, c0:c1], self._ys_m[r0:r1, None])
                 ok[r0:r1, c0 - ax0 : c1 - ax0] &= ~_segments_hit_box(xa, ya, ddx, ddy, block)
-            cost = edge_cost(
-                ddx * ddx + ddy * ddy,
-                self._z_m[src],
-                self._z_m[dst],
-                self._h_m[src],
-                self._h_m[dst],
-                self._alpha,
-            )
-            cost[~ok] = np.inf
-            weights[(*src, slot)] = cost
-            weights[(*dst, 7 - slot)] = cost
-        flat = weights.reshape(n, 8)
-        present = np.isfinite(flat)
-        offsets = np.array([oy * nx + ox for ox, oy in _SLOTS], dtype=np.int32)
-        columns = np.arange(n, dtype=np.int32)[:, None] + offsets[None, :]
+            bits[src] |= ok.view(np.uint8) << np.uint8(slot)
+            bits[dst] |= ok.view(np.uint8) << np.uint8(7 - slot)
+        flat = bits.reshape(-1)
+        flat.setflags(write=False)
+        return flat
+
+    def _build_graph(self) -> sp.csr_matrix:
+        t = self._terrain
+        n = t.nx * t.ny
+        counts = _POPCOUNT[self._edge_bits]
+        if int(counts.sum(dtype=np.int64)) > _CSR_MAX_EDGES:
+            raise InputError(f"terrain of {n} cells: too many edges for an int32 CSR graph")
         indptr = np.zeros(n + 1, dtype=np.int32)
-        np.cumsum(present.sum(axis=1, dtype=np.int32), out=indptr[1:])
-        graph = sp.csr_matrix((flat[present], columns[present], indptr), shape=(n, n), copy=False)
+        np.cumsum(counts, out=indptr[1:])
+        del counts
+        data, indices = _csr_fill(
+            self._z_m, self._z_min_m, self._alpha, self._edge_bits, t.nx, t.dx_m, t.dy_m, indptr
+        )
+        graph = sp.csr_matrix((data, indices, indptr), shape=(n, n), copy=False)
         graph.has_sorted_indices = True
         return graph
 
@@ -208,24 +382,29 @@ class GridPlanner:
         """``[iy, ix]`` True for every removed node: no data, building, or inside a no-fly disk."""
         removed = self._static_removed.copy()
         for zone in no_fly:
-            removed |= self._zone_mask(zone)
+            rows, cols, inside = self._zone_window(zone)
+            removed[rows, cols] |= inside
         return removed
 
-    def _zone_mask(self, zone: NoFlyZone) -> BoolGrid:
-        """``[iy, ix]`` True where ``hypot(x - x_c, y - y_c) < radius`` (computed in its window)."""
+    def _zone_window(self, zone: NoFlyZone) -> tuple[slice, slice, BoolGrid]:
+        """The window of cells around a zone and its mask ``hypot(x - x_c, y - y_c) < radius``."""
         if not all(math.isfinite(v) for v in (zone.x_m, zone.y_m, zone.radius_m)):
             raise InputError(f"no-fly zone {zone}: centre and radius must be finite")
         t = self._terrain
-        mask = np.zeros((t.ny, t.nx), dtype=bool)
-        r = zone.radius_m
-        if r <= 0.0:
-            return mask
+        r = max(zone.radius_m, 0.0)
         ix0, ix1 = _window(zone.x_m - r, zone.x_m + r, t.origin_x_m, t.dx_m, t.nx)
         iy0, iy1 = _window(zone.y_m - r, zone.y_m + r, t.origin_y_m, t.dy_m, t.ny)
         ddx = self._xs_m[ix0:ix1][None, :] - zone.x_m
         ddy = self._ys_m[iy0:iy1][:, None] - zone.y_m
-        mask[iy0:iy1, ix0:ix1] = np.hypot(ddx, ddy) < r
-        return mask
+        return slice(iy0, iy1), slice(ix0, ix1), np.hypot(ddx, ddy) < r
+
+    def _in_zone(self, zone: NoFlyZone, ix: int, iy: int) -> bool:
+        rows, cols, inside = self._zone_window(zone)
+        return (
+            rows.start <= iy < rows.stop
+            and cols.start <= ix < cols.stop
+            and bool(inside[iy - rows.start, ix - cols.start])
+        )
 
     def _snap(
         self,
@@ -266,39 +445,8 @@ class GridPlanner:
             return "the terrain has no data there"
         if self._in_building[iy, ix]:
             return "it is inside a building footprint"
-        zone = next(z for z in no_fly if self._zone_mask(z)[iy, ix])
+        zone = next(z for z in no_fly if self._in_zone(z, ix, iy))
         return f"it is inside the no-fly zone at ({zone.x_m:g}, {zone.y_m:g}) r={zone.radius_m:g}"
-
-    def _masked_graph(self, removed: BoolGrid) -> sp.csr_matrix:
-        """The graph with the outgoing weights of every zone-removed node set to ``inf``."""
-        g = self._graph
-        extra = np.flatnonzero(removed & ~self._static_removed)
-        if extra.size == 0:
-            return g
-        starts = g.indptr[extra].astype(np.int64)
-        counts = g.indptr[extra + 1].astype(np.int64) - starts
-        entries = np.repeat(starts - np.cumsum(counts) + counts, counts) + np.arange(counts.sum())
-        data = g.data.copy()
-        data[entries] = np.inf
-        return sp.csr_matrix((data, g.indices, g.indptr), shape=g.shape, copy=False)
-
-    def _line_bound(self, s: int, goal: int, removed: BoolGrid) -> float:
-        """Cost of the straight 8-neighbour grid line from ``s`` to ``goal``; ``inf`` if blocked."""
-        nx = self._terrain.nx
-        six, siy, gix, giy = s % nx, s // nx, goal % nx, goal // nx
-        steps = max(abs(gix - six), abs(giy - siy))
-        if steps == 0:
-            return 0.0
-        k = np.arange(steps + 1, dtype=np.float64) / steps
-        ix = six + np.floor(k * (gix - six) + 0.5).astype(np.int64)
-        iy = siy + np.floor(k * (giy - siy) + 0.5).astype(np.int64)
-        if removed[iy, ix].any():
-            return math.inf
-        nodes = iy * nx + ix
-        w = np.asarray(self._graph[nodes[:-1], nodes[1:]], dtype=np.float64).ravel()
-        if (w == 0.0).any():  # a structural zero: the edge is missing (a building cuts it)
-            return math.inf
-        return math.fsum(w.tolist())
 
     def plan(
         self,
@@ -324,37 +472,36 @@ class GridPlanner:
                 raise InputError(f"{name} must be 'exact' or 'nearest_valid', got {snap!r}")
         if not math.isfinite(clearance_m):
             raise InputError(f"clearance_m must be finite, got {clearance_m}")
-        nx = self._terrain.nx
+        t = self._terrain
         removed = self.node_removed_mask(no_fly)
         six, siy = self._snap("start", start_xy, removed, no_fly, start_snap)
         gix, giy = self._snap("goal", goal_xy, removed, no_fly, goal_snap)
-        s, goal = siy * nx + six, giy * nx + gix
-        bound = self._line_bound(s, goal, removed)
-        limit = bound * (1.0 + _LIMIT_SLACK) + _LIMIT_SLACK if math.isfinite(bound) else np.inf
-        dist, pred = dijkstra(
-            self._masked_graph(removed),
-            directed=True,
-            indices=s,
-            return_predecessors=True,
-            limit=limit,
+        nodes = _astar(
+            self._z_m,
+            self._z_min_m,
+            self._alpha,
+            self._edge_bits,
+            removed.reshape(-1),  # consumed: the search's closed flags
+            t.nx,
+            t.dx_m,
+            t.dy_m,
+            siy * t.nx + six,
+            giy * t.nx + gix,
         )
-        if not math.isfinite(float(dist[goal])):
+        if nodes.size == 0:
             raise NoPathError(
                 f"no path joins start ({six}, {siy}) and goal ({gix}, {giy}) "
                 "(removed nodes or missing data separate them)"
             )
-        chain = [goal]
-        while chain[-1] != s:
-            chain.append(int(pred[chain[-1]]))
-        nodes = np.array(chain[::-1], dtype=np.int64)
         return self._path(nodes, clearance_m)
 
     def _path(self, nodes: IntArray, clearance_m: float) -> PlannedPath:
-        nx = self._terrain.nx
-        ix, iy = nodes % nx, nodes // nx
+        t = self._terrain
+        ix, iy = nodes % t.nx, nodes // t.nx
         x, y = self._xs_m[ix], self._ys_m[iy]
-        z, h = self._z_m[iy, ix], self._h_m[iy, ix]
-        dxy_sq = (np.diff(ix) * self._terrain.dx_m) ** 2 + (np.diff(iy) * self._terrain.dy_m) ** 2
+        z = self._z_m[nodes]
+        h = z - self._z_min_m
+        dxy_sq = (np.diff(ix) * t.dx_m) ** 2 + (np.diff(iy) * t.dy_m) ** 2
         costs = edge_cost(dxy_sq, z[:-1], z[1:], h[:-1], h[1:], self._alpha)
         length = np.sqrt(dxy_sq + np.diff(z) ** 2)
         return PlannedPath(
