@@ -20,6 +20,9 @@ from mission_service.types import DEFAULT_MAX_CELLS
 EXIT_INPUT = 2
 MAX_GENERATED_CELLS = 4096
 """Largest ``terrain generate --size`` (its spectral synthesis holds n^2 complex numbers)."""
+PNG_MAX_CELLS = 512
+"""``plan --png`` contours the terrain on at most this many cells a side (every k-th cell): the
+figure is about 700 px wide, and the full 4096 x 4096 grid took 700 MB and 15 s to contour."""
 
 
 class _Parser(argparse.ArgumentParser):
@@ -63,6 +66,23 @@ def _write_text(flag: str, out: Path, text: str) -> None:
         out.write_text(text, encoding="utf-8")
     except OSError as err:
         raise InputError(f"{flag}: cannot write '{out}': {err.strerror}") from None
+
+
+def _png_terrain(terrain: Any) -> Any:
+    """The terrain under ``plan --png``: every ``ceil(n / PNG_MAX_CELLS)``-th cell of each axis."""
+    from mission_service.core.terrain import Terrain
+
+    if terrain is None or max(terrain.nx, terrain.ny) <= PNG_MAX_CELLS:
+        return terrain
+    kx, ky = -(-terrain.nx // PNG_MAX_CELLS), -(-terrain.ny // PNG_MAX_CELLS)
+    return Terrain(
+        heights_m=terrain.heights_m[::ky, ::kx],
+        dx_m=terrain.dx_m * kx,
+        dy_m=terrain.dy_m * ky,
+        origin_x_m=terrain.origin_x_m,
+        origin_y_m=terrain.origin_y_m,
+        geo=terrain.geo,
+    )
 
 
 def _plan_frame(args: argparse.Namespace, terrain: Any) -> Any:
@@ -166,7 +186,7 @@ def _cmd_plan(args: argparse.Namespace) -> int:
     if args.png:
         from mission_service.plots import plot_plans_top
 
-        plot_plans_top(Path(args.png), terrain, [p for p, _ in plans], zones, blocks)
+        plot_plans_top(Path(args.png), _png_terrain(terrain), [p for p, _ in plans], zones, blocks)
     if not args.json:
         for p, ms in plans:
             print(

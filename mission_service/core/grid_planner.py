@@ -10,8 +10,8 @@ with ``|.|`` the 3-D distance and ``h = z - min valid z >= 0`` the relative heig
 
 The graph is implicit: the planner keeps one byte per cell whose bit ``k`` says that the edge to
 neighbour slot ``k`` exists, and the search computes ``C_ij`` from the heights when it relaxes the
-edge. The minimum-cost path is found exactly by A* (compiled with numba, a binary heap) with the
-heuristic
+edge. The minimum-cost path is found exactly by A* (:func:`grid_search.astar`, compiled with
+numba; a binary heap) with the heuristic
 
     ``H(v) = (1 - 1e-9) * sqrt(L(v)^2 + (z_v - z_goal)^2)``,
     ``L(v) = m * sqrt(dx^2 + dy^2) + (a - m) * dx + (b - m) * dy``, ``m = min(a, b)``,
@@ -39,18 +39,18 @@ Removed nodes:
   graph is copied.
 
 Memory per cell: 3 bytes kept by the planner (edge bits, removed and building masks) beside the
-terrain, and 11 bytes during a query (its mask, the float64 distance, the arrival slot, the
-closed flag) plus the heap. The scipy CSR of the same graph (``graph``: float64 weights, int32
+terrain, and 10 bytes during a query (its removed-node mask, which the search consumes as its
+closed flags, the float64 distance and the arrival slot, the last two touched only where the
+search reaches) plus the heap. The scipy CSR of the same graph (``graph``: float64 weights, int32
 indices, about 100 bytes per cell) is built only when asked for.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
-from typing import Literal, TypeVar, cast
+from collections.abc import Sequence
+from typing import Literal
 
-import numba
 import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
@@ -62,7 +62,6 @@ from mission_service.types import Block, FloatArray, IntArray, NoFlyZone, Planne
 BoolGrid = NDArray[np.bool_]
 ByteArray = NDArray[np.uint8]
 Int8Array = NDArray[np.int8]
-_F = TypeVar("_F", bound=Callable[..., object])
 
 # Neighbour slots (ox, oy) in ascending order of node offset oy * nx + ox, so that every CSR row
 # has sorted column indices. Slot k and slot 7 - k are opposite directions.
@@ -79,16 +78,10 @@ _SLOTS: tuple[tuple[int, int], ...] = (
 _FORWARD_SLOTS = (4, 5, 6, 7)
 _SLOT_X = np.array([ox for ox, _ in _SLOTS], dtype=np.int64)
 _SLOT_Y = np.array([oy for _, oy in _SLOTS], dtype=np.int64)
+_SLOT_X.setflags(write=False)
+_SLOT_Y.setflags(write=False)
 _POPCOUNT = np.array([bin(b).count("1") for b in range(256)], dtype=np.int32)
-_HEURISTIC_SHRINK = 1.0 - 1e-9
-_HEAP_START = 1024
-_START_MARK = 255
 _CSR_MAX_EDGES = np.iinfo(np.int32).max
-
-
-def _compiled(fn: _F) -> _F:
-    """numba's ``njit`` (cached on disk, the GIL released), typed as the function it compiles."""
-    return cast(_F, numba.njit(cache=True, nogil=True)(fn))
 
 
 def edge_cost(
@@ -102,151 +95,11 @@ def edge_cost(
     """``C_ij = sqrt(dxy^2 + (z_b - z_a)^2) * (1 + alpha * (h_a + h_b) / 2)`` (eq. 6.3).
 
     Symmetric to the last bit (``(z_b - z_a)^2 == (z_a - z_b)^2``, ``h_a + h_b == h_b + h_a``),
-    so both directions of an edge carry the same weight; :func:`_edge_weight` is the same
+    so both directions of an edge carry the same weight; ``grid_search.edge_weight`` is the same
     expression, operation for operation, in the compiled search.
     """
     length = np.sqrt(dxy_sq_m2 + (z_b_m - z_a_m) ** 2)
     return np.asarray(length * (1.0 + alpha * (h_a_m + h_b_m) / 2.0), dtype=np.float64)
-
-
-@_compiled
-def _edge_weight(
-    dxy_sq_m2: float, z_a_m: float, z_b_m: float, z_min_m: float, alpha: float
-) -> float:
-    """:func:`edge_cost` of one edge, with ``h = z - z_min`` (compiled)."""
-    length = math.sqrt(dxy_sq_m2 + (z_b_m - z_a_m) ** 2)
-    return length * (1.0 + alpha * ((z_a_m - z_min_m) + (z_b_m - z_min_m)) / 2.0)
-
-
-@_compiled
-def _astar(
-    z_m: FloatArray,
-    z_min_m: float,
-    alpha: float,
-    edge_bits: ByteArray,
-    closed: BoolGrid,
-    nx: int,
-    dx_m: float,
-    dy_m: float,
-    start: int,
-    goal: int,
-) -> IntArray:
-    """The nodes of a minimum-cost path ``start -> goal`` (empty if none), flat arrays (compiled).
-
-    A* with the heuristic of the module docstring. ``closed`` enters as the removed-node mask
-    and is consumed (a removed node is never entered, as if closed). Per node: ``g`` (float64)
-    and the arrival slot + 1 (0: not reached, 255: the start), both zero-initialised so that
-    the pages of nodes never reached are never touched; a binary min-heap of ``(g + H, node)``
-    entries, grown by doubling, with lazy deletion; the goal's first pop ends the search.
-    """
-    n = z_m.size
-    step_sq = np.empty(8, dtype=np.float64)
-    offset = np.empty(8, dtype=np.int64)
-    for k in range(8):
-        ddx, ddy = _SLOT_X[k] * dx_m, _SLOT_Y[k] * dy_m
-        step_sq[k] = ddx * ddx + ddy * ddy
-        offset[k] = _SLOT_Y[k] * nx + _SLOT_X[k]
-    diag_m = math.sqrt(dx_m * dx_m + dy_m * dy_m)
-    gx, gy, z_goal = goal % nx, goal // nx, z_m[goal]
-    dist = np.zeros(n, dtype=np.float64)
-    arrival = np.zeros(n, dtype=np.uint8)
-    keys = np.empty(_HEAP_START, dtype=np.float64)
-    nodes = np.empty(_HEAP_START, dtype=np.int64)
-    arrival[start] = _START_MARK
-    keys[0], nodes[0], size = 0.0, start, 1
-    while size > 0:
-        # pop the smallest key: the last entry sifts down from the root
-        u = nodes[0]
-        size -= 1
-        key, node, i = keys[size], nodes[size], 0
-        while True:
-            child = 2 * i + 1
-            if child >= size:
-                break
-            if child + 1 < size and keys[child + 1] < keys[child]:
-                child += 1
-            if key <= keys[child]:
-                break
-            keys[i], nodes[i] = keys[child], nodes[child]
-            i = child
-        keys[i], nodes[i] = key, node
-        if closed[u]:
-            continue
-        closed[u] = True
-        if u == goal:
-            break
-        ux, uy, z_u, g_u, bits = u % nx, u // nx, z_m[u], dist[u], edge_bits[u]
-        for k in range(8):
-            if not (bits >> k) & 1:
-                continue
-            v = u + offset[k]
-            if closed[v]:
-                continue
-            z_v = z_m[v]
-            g_v = g_u + _edge_weight(step_sq[k], z_u, z_v, z_min_m, alpha)
-            if arrival[v] != 0 and g_v >= dist[v]:
-                continue
-            dist[v] = g_v
-            arrival[v] = k + 1
-            a, b = abs(ux + _SLOT_X[k] - gx), abs(uy + _SLOT_Y[k] - gy)
-            m = min(a, b)
-            flat_m = m * diag_m + (a - m) * dx_m + (b - m) * dy_m
-            dz_m = z_v - z_goal
-            key = g_v + _HEURISTIC_SHRINK * math.sqrt(flat_m * flat_m + dz_m * dz_m)
-            # push: grow by doubling, then sift up from the end
-            if size == keys.size:
-                keys = np.concatenate((keys, np.empty(size, dtype=np.float64)))
-                nodes = np.concatenate((nodes, np.empty(size, dtype=np.int64)))
-            i = size
-            size += 1
-            while i > 0:
-                parent = (i - 1) >> 1
-                if keys[parent] <= key:
-                    break
-                keys[i], nodes[i] = keys[parent], nodes[parent]
-                i = parent
-            keys[i], nodes[i] = key, v
-    if not closed[goal]:
-        return np.empty(0, dtype=np.int64)
-    count = 1
-    v = goal
-    while v != start:
-        v -= offset[arrival[v] - 1]
-        count += 1
-    path = np.empty(count, dtype=np.int64)
-    v = goal
-    for i in range(count - 1, -1, -1):
-        path[i] = v
-        if i > 0:
-            v -= offset[arrival[v] - 1]
-    return path
-
-
-@_compiled
-def _csr_fill(
-    z_m: FloatArray,
-    z_min_m: float,
-    alpha: float,
-    edge_bits: ByteArray,
-    nx: int,
-    dx_m: float,
-    dy_m: float,
-    indptr: NDArray[np.int32],
-) -> tuple[FloatArray, NDArray[np.int32]]:
-    """The CSR weights and column indices of the edges in ``edge_bits`` (rows sorted; compiled)."""
-    data = np.empty(indptr[-1], dtype=np.float64)
-    indices = np.empty(indptr[-1], dtype=np.int32)
-    for u in range(z_m.size):
-        p = indptr[u]
-        bits = edge_bits[u]
-        for k in range(8):
-            if (bits >> k) & 1:
-                ddx, ddy = _SLOT_X[k] * dx_m, _SLOT_Y[k] * dy_m
-                v = u + _SLOT_Y[k] * nx + _SLOT_X[k]
-                data[p] = _edge_weight(ddx * ddx + ddy * ddy, z_m[u], z_m[v], z_min_m, alpha)
-                indices[p] = v
-                p += 1
-    return data, indices
 
 
 def _window(lo: float, hi: float, origin: float, step: float, n: int) -> tuple[int, int]:
@@ -287,6 +140,9 @@ class GridPlanner:
     def __init__(self, terrain: Terrain, alpha: float, blocks: Sequence[Block] = ()) -> None:
         if not (math.isfinite(alpha) and alpha >= 0.0):
             raise InputError(f"alpha must be finite and >= 0, got {alpha}")
+        # numba and the compiled search load here (once per process), never inside a plan
+        from mission_service.core import grid_search  # noqa: F401
+
         self._terrain = terrain
         self._alpha = float(alpha)
         self._blocks = tuple(blocks)
@@ -295,6 +151,7 @@ class GridPlanner:
         self._xs_m: FloatArray = xs
         self._ys_m: FloatArray = ys
         self._z_m: FloatArray = np.ascontiguousarray(terrain.heights_m).reshape(-1)
+        self._z_m.setflags(write=False)
         self._z_min_m = terrain.min_height_m
         in_building = np.zeros((ny, nx), dtype=bool)
         for block in self._blocks:
@@ -371,8 +228,19 @@ class GridPlanner:
         indptr = np.zeros(n + 1, dtype=np.int32)
         np.cumsum(counts, out=indptr[1:])
         del counts
-        data, indices = _csr_fill(
-            self._z_m, self._z_min_m, self._alpha, self._edge_bits, t.nx, t.dx_m, t.dy_m, indptr
+        from mission_service.core.grid_search import csr_fill
+
+        data, indices = csr_fill(
+            self._z_m,
+            self._z_min_m,
+            self._alpha,
+            self._edge_bits,
+            _SLOT_X,
+            _SLOT_Y,
+            t.nx,
+            t.dx_m,
+            t.dy_m,
+            indptr,
         )
         graph = sp.csr_matrix((data, indices, indptr), shape=(n, n), copy=False)
         graph.has_sorted_indices = True
@@ -476,12 +344,16 @@ class GridPlanner:
         removed = self.node_removed_mask(no_fly)
         six, siy = self._snap("start", start_xy, removed, no_fly, start_snap)
         gix, giy = self._snap("goal", goal_xy, removed, no_fly, goal_snap)
-        nodes = _astar(
+        from mission_service.core.grid_search import astar
+
+        nodes = astar(
             self._z_m,
             self._z_min_m,
             self._alpha,
             self._edge_bits,
             removed.reshape(-1),  # consumed: the search's closed flags
+            _SLOT_X,
+            _SLOT_Y,
             t.nx,
             t.dx_m,
             t.dy_m,
