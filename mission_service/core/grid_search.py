@@ -76,6 +76,91 @@ def edge_weight(
     return length * (1.0 + alpha * ((z_a_m - z_min_m) + (z_b_m - z_min_m)) / 2.0)
 
 
+@_compiled()
+def _expand(
+    z_m: FloatArray,
+    z_min_m: float,
+    alpha: float,
+    edge_bits: NDArray[np.uint8],
+    closed: NDArray[np.bool_],
+    slot_x: IntArray,
+    slot_y: IntArray,
+    nx: int,
+    dx_m: float,
+    dy_m: float,
+    goal: int,
+    dist: FloatArray,
+    arrival: NDArray[np.uint8],
+    keys: FloatArray,
+    nodes: IntArray,
+    size: int,
+) -> int:
+    """Run A* from the heap ``keys[:size], nodes[:size]`` until the goal is closed (returns -1),
+    the heap is empty (0), or it may not hold one more node's 8 pushes (returns its size: the
+    caller grows it and calls again). The arrays are never replaced here, which keeps numba's
+    loop free of reference counting."""
+    step_sq = np.empty(8, dtype=np.float64)
+    offset = np.empty(8, dtype=np.int64)
+    for k in range(8):
+        ddx, ddy = slot_x[k] * dx_m, slot_y[k] * dy_m
+        step_sq[k] = ddx * ddx + ddy * ddy
+        offset[k] = slot_y[k] * nx + slot_x[k]
+    diag_m = math.sqrt(dx_m * dx_m + dy_m * dy_m)
+    gx, gy, z_goal = goal % nx, goal // nx, z_m[goal]
+    while size > 0:
+        if size + 8 > keys.size:
+            return size
+        # pop the smallest key: the last entry sifts down from the root
+        u = nodes[0]
+        size -= 1
+        key, node, i = keys[size], nodes[size], 0
+        while True:
+            child = 2 * i + 1
+            if child >= size:
+                break
+            if child + 1 < size and keys[child + 1] < keys[child]:
+                child += 1
+            if key <= keys[child]:
+                break
+            keys[i], nodes[i] = keys[child], nodes[child]
+            i = child
+        keys[i], nodes[i] = key, node
+        if closed[u]:
+            continue
+        closed[u] = True
+        if u == goal:
+            return -1
+        ux, uy, z_u, g_u, bits = u % nx, u // nx, z_m[u], dist[u], edge_bits[u]
+        for k in range(8):
+            if not (bits >> k) & 1:
+                continue
+            v = u + offset[k]
+            if closed[v]:
+                continue
+            z_v = z_m[v]
+            g_v = g_u + edge_weight(step_sq[k], z_u, z_v, z_min_m, alpha)
+            if arrival[v] != 0 and g_v >= dist[v]:
+                continue
+            dist[v] = g_v
+            arrival[v] = k + 1
+            a, b = abs(ux + slot_x[k] - gx), abs(uy + slot_y[k] - gy)
+            m = min(a, b)
+            flat_m = m * diag_m + (a - m) * dx_m + (b - m) * dy_m
+            dz_m = z_v - z_goal
+            key = g_v + HEURISTIC_SHRINK * math.sqrt(flat_m * flat_m + dz_m * dz_m)
+            # push: sift up from the end
+            i = size
+            size += 1
+            while i > 0:
+                parent = (i - 1) >> 1
+                if keys[parent] <= key:
+                    break
+                keys[i], nodes[i] = keys[parent], nodes[parent]
+                i = parent
+            keys[i], nodes[i] = key, v
+    return 0
+
+
 @_compiled(_ASTAR_SIGNATURE)
 def astar(
     z_m: FloatArray,
@@ -99,78 +184,44 @@ def astar(
     ``closed`` enters as the removed-node mask and is consumed (a removed node is never
     entered, as if closed). Per node: ``g`` (float64) and the arrival slot + 1 (0: not reached,
     255: the start), both zero-initialised so that the pages of nodes never reached are never
-    touched; a binary min-heap of ``(g + H, node)`` entries, grown by doubling, with lazy
-    deletion (a stale entry pops a closed node and is skipped); the goal's first pop ends it.
+    touched; a binary min-heap of ``(g + H, node)`` entries with lazy deletion (a stale entry
+    pops a closed node and is skipped), doubled whenever :func:`_expand` asks; the goal's first
+    pop ends the search.
     """
     n = z_m.size
-    step_sq = np.empty(8, dtype=np.float64)
-    offset = np.empty(8, dtype=np.int64)
-    for k in range(8):
-        ddx, ddy = slot_x[k] * dx_m, slot_y[k] * dy_m
-        step_sq[k] = ddx * ddx + ddy * ddy
-        offset[k] = slot_y[k] * nx + slot_x[k]
-    diag_m = math.sqrt(dx_m * dx_m + dy_m * dy_m)
-    gx, gy, z_goal = goal % nx, goal // nx, z_m[goal]
     dist = np.zeros(n, dtype=np.float64)
     arrival = np.zeros(n, dtype=np.uint8)
     keys = np.empty(_HEAP_START, dtype=np.float64)
     nodes = np.empty(_HEAP_START, dtype=np.int64)
     arrival[start] = _START_MARK
-    keys[0], nodes[0], size = 0.0, start, 1
-    while size > 0:
-        # pop the smallest key: the last entry sifts down from the root
-        u = nodes[0]
-        size -= 1
-        key, node, i = keys[size], nodes[size], 0
-        while True:
-            child = 2 * i + 1
-            if child >= size:
-                break
-            if child + 1 < size and keys[child + 1] < keys[child]:
-                child += 1
-            if key <= keys[child]:
-                break
-            keys[i], nodes[i] = keys[child], nodes[child]
-            i = child
-        keys[i], nodes[i] = key, node
-        if closed[u]:
-            continue
-        closed[u] = True
-        if u == goal:
+    keys[0], nodes[0] = 0.0, start
+    size = 1
+    while True:
+        size = _expand(
+            z_m,
+            z_min_m,
+            alpha,
+            edge_bits,
+            closed,
+            slot_x,
+            slot_y,
+            nx,
+            dx_m,
+            dy_m,
+            goal,
+            dist,
+            arrival,
+            keys,
+            nodes,
+            size,
+        )
+        if size <= 0:
             break
-        ux, uy, z_u, g_u, bits = u % nx, u // nx, z_m[u], dist[u], edge_bits[u]
-        for k in range(8):
-            if not (bits >> k) & 1:
-                continue
-            v = u + offset[k]
-            if closed[v]:
-                continue
-            z_v = z_m[v]
-            g_v = g_u + edge_weight(step_sq[k], z_u, z_v, z_min_m, alpha)
-            if arrival[v] != 0 and g_v >= dist[v]:
-                continue
-            dist[v] = g_v
-            arrival[v] = k + 1
-            a, b = abs(ux + slot_x[k] - gx), abs(uy + slot_y[k] - gy)
-            m = min(a, b)
-            flat_m = m * diag_m + (a - m) * dx_m + (b - m) * dy_m
-            dz_m = z_v - z_goal
-            key = g_v + HEURISTIC_SHRINK * math.sqrt(flat_m * flat_m + dz_m * dz_m)
-            # push: grow by doubling, then sift up from the end
-            if size == keys.size:
-                keys = np.concatenate((keys, np.empty(size, dtype=np.float64)))
-                nodes = np.concatenate((nodes, np.empty(size, dtype=np.int64)))
-            i = size
-            size += 1
-            while i > 0:
-                parent = (i - 1) >> 1
-                if keys[parent] <= key:
-                    break
-                keys[i], nodes[i] = keys[parent], nodes[parent]
-                i = parent
-            keys[i], nodes[i] = key, v
-    if not closed[goal]:
+        keys = np.concatenate((keys, np.empty(keys.size, dtype=np.float64)))
+        nodes = np.concatenate((nodes, np.empty(nodes.size, dtype=np.int64)))
+    if size == 0:
         return np.empty(0, dtype=np.int64)
+    offset = slot_y * nx + slot_x
     count = 1
     v = goal
     while v != start:
