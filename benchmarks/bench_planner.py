@@ -48,7 +48,6 @@ from scipy.sparse.csgraph import dijkstra
 
 from mission_service.adapters.terrain_files import load_terrain
 from mission_service.core.grid_planner import GridPlanner
-from mission_service.core.terrain import Terrain
 from mission_service.core.terrain_gen import fractal_terrain
 from mission_service.types import NoFlyZone
 
@@ -71,15 +70,6 @@ def _repeats(size: int, repeats: int) -> int:
 # --- the previous planner's search on the CSR (the baseline) ------------------------------------
 
 
-def _zone_removed(terrain: Terrain, zones: list[NoFlyZone]) -> np.ndarray:
-    x = terrain.origin_x_m + np.arange(terrain.nx)[None, :] * terrain.dx_m
-    y = terrain.origin_y_m + np.arange(terrain.ny)[:, None] * terrain.dy_m
-    out = np.zeros((terrain.ny, terrain.nx), dtype=bool)
-    for z in zones:
-        out |= np.hypot(x - z.x_m, y - z.y_m) < z.radius_m
-    return out.reshape(-1)
-
-
 def _line_bound(graph: sp.csr_matrix, nx_: int, s: int, g: int, removed: np.ndarray) -> float:
     six, siy, gix, giy = s % nx_, s // nx_, g % nx_, g // nx_
     steps = max(abs(gix - six), abs(giy - siy))
@@ -93,13 +83,12 @@ def _line_bound(graph: sp.csr_matrix, nx_: int, s: int, g: int, removed: np.ndar
     return math.inf if (w == 0.0).any() else math.fsum(w.tolist())
 
 
-def _csr_plan(
-    graph: sp.csr_matrix, terrain: Terrain, s: int, g: int, zones: list[NoFlyZone]
-) -> float:
+def _csr_plan(planner: GridPlanner, s: int, g: int, zones: list[NoFlyZone]) -> float:
     """The previous ``plan()`` search: masked weights, bounded Dijkstra, predecessor chain."""
-    removed = _zone_removed(terrain, zones)
+    graph = planner.graph
+    removed = planner.node_removed_mask(zones).reshape(-1)
     masked = graph
-    rows = np.flatnonzero(removed)
+    rows = np.flatnonzero(removed & ~planner.node_removed_mask().reshape(-1))
     if rows.size:
         starts = graph.indptr[rows].astype(np.int64)
         counts = graph.indptr[rows + 1].astype(np.int64) - starts
@@ -107,7 +96,7 @@ def _csr_plan(
         data = graph.data.copy()
         data[entries] = np.inf
         masked = sp.csr_matrix((data, graph.indices, graph.indptr), shape=graph.shape, copy=False)
-    bound = _line_bound(graph, terrain.nx, s, g, removed)
+    bound = _line_bound(graph, planner.terrain.nx, s, g, removed)
     limit = bound * (1 + _LIMIT_SLACK) + _LIMIT_SLACK if math.isfinite(bound) else np.inf
     dist, pred = dijkstra(masked, indices=s, return_predecessors=True, limit=limit)
     chain = [g]
@@ -122,11 +111,11 @@ def _csr_plan(
 def _csr_child(path: str, zone: list[float]) -> None:
     """The CSR replan with loading: the previous planner's memory, imports included."""
     terrain = load_terrain(Path(path))
-    graph = GridPlanner(terrain, ALPHA).graph
+    planner = GridPlanner(terrain, ALPHA)
     start, goal = _query(terrain.nx)
     s = round(start[1]) * terrain.nx + round(start[0])
     g = round(goal[1]) * terrain.nx + round(goal[0])
-    print(f"{_csr_plan(graph, terrain, s, g, [NoFlyZone(*zone)]):.6f}")
+    print(f"{_csr_plan(planner, s, g, [NoFlyZone(*zone)]):.6f}")
 
 
 def _cli(path: Path, size: int, out: Path, zone: list[float] | None) -> tuple[Any, float]:
@@ -198,8 +187,8 @@ def _bench_size(
             "scipy": lambda: dijkstra(graph, indices=s),
             "plan": lambda: planner.plan(start, goal),
             "replan": lambda: planner.plan(start, goal, no_fly=[zone]),
-            "csr_plan": lambda: _csr_plan(graph, terrain, s, g, []),
-            "csr_replan": lambda: _csr_plan(graph, terrain, s, g, [zone]),
+            "csr_plan": lambda: _csr_plan(planner, s, g, []),
+            "csr_replan": lambda: _csr_plan(planner, s, g, [zone]),
         },
         n_rep,
     )
@@ -208,7 +197,7 @@ def _bench_size(
     scipy_cost = float(dijkstra(graph, indices=s)[g])
     for what, cost, expected in (
         ("plan", path.cost, scipy_cost),
-        ("replan", replan.cost, _csr_plan(graph, terrain, s, g, [zone])),
+        ("replan", replan.cost, _csr_plan(planner, s, g, [zone])),
         ("command line", mem["cli_cost"], scipy_cost),
     ):
         if not math.isclose(cost, expected, rel_tol=1e-9):

@@ -49,7 +49,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 import scipy.sparse as sp
@@ -58,6 +58,9 @@ from numpy.typing import NDArray
 from mission_service.core.terrain import Terrain
 from mission_service.errors import InputError, NoPathError
 from mission_service.types import Block, FloatArray, IntArray, NoFlyZone, PlannedPath
+
+if TYPE_CHECKING:  # the module itself loads numba: imported when a planner is built
+    from mission_service.core.grid_search import GridGraph
 
 BoolGrid = NDArray[np.bool_]
 ByteArray = NDArray[np.uint8]
@@ -167,6 +170,17 @@ class GridPlanner:
         self._in_building: BoolGrid = in_building
         self._static_removed: BoolGrid = ~terrain.valid | in_building
         self._edge_bits: ByteArray = self._build_edge_bits()
+        self._implicit: GridGraph = (
+            self._z_m,
+            self._z_min_m,
+            self._alpha,
+            self._edge_bits,
+            _SLOT_X,
+            _SLOT_Y,
+            nx,
+            terrain.dx_m,
+            terrain.dy_m,
+        )
         self._graph: sp.csr_matrix | None = None
 
     @property
@@ -230,18 +244,7 @@ class GridPlanner:
         del counts
         from mission_service.core.grid_search import csr_fill
 
-        data, indices = csr_fill(
-            self._z_m,
-            self._z_min_m,
-            self._alpha,
-            self._edge_bits,
-            _SLOT_X,
-            _SLOT_Y,
-            t.nx,
-            t.dx_m,
-            t.dy_m,
-            indptr,
-        )
+        data, indices = csr_fill(self._implicit, indptr)
         graph = sp.csr_matrix((data, indices, indptr), shape=(n, n), copy=False)
         graph.has_sorted_indices = True
         return graph
@@ -347,16 +350,8 @@ class GridPlanner:
         from mission_service.core.grid_search import astar
 
         nodes = astar(
-            self._z_m,
-            self._z_min_m,
-            self._alpha,
-            self._edge_bits,
+            self._implicit,
             removed.reshape(-1),  # consumed: the search's closed flags
-            _SLOT_X,
-            _SLOT_Y,
-            t.nx,
-            t.dx_m,
-            t.dy_m,
             siy * t.nx + six,
             giy * t.nx + gix,
         )

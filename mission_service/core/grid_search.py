@@ -25,6 +25,11 @@ from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
+GridGraph = tuple[
+    FloatArray, float, float, NDArray[np.uint8], IntArray, IntArray, int, float, float
+]
+"""``(z_m, z_min_m, alpha, edge_bits, slot_x, slot_y, nx, dx_m, dy_m)``: the implicit graph (all
+arrays flat, C-contiguous and read-only; ``slot_*`` the 8 neighbour offsets in cells)."""
 _F = TypeVar("_F", bound=Callable[..., object])
 
 HEURISTIC_SHRINK = 1.0 - 1e-9
@@ -36,20 +41,10 @@ _START_MARK = 255
 _RO_F64 = nt.Array(nt.float64, 1, "C", readonly=True)
 _RO_U8 = nt.Array(nt.uint8, 1, "C", readonly=True)
 _RO_I64 = nt.Array(nt.int64, 1, "C", readonly=True)
-_ASTAR_SIGNATURE = nt.int64[::1](
-    _RO_F64,  # z_m
-    nt.float64,  # z_min_m
-    nt.float64,  # alpha
-    _RO_U8,  # edge_bits
-    nt.boolean[::1],  # closed
-    _RO_I64,  # slot_x
-    _RO_I64,  # slot_y
-    nt.int64,  # nx
-    nt.float64,  # dx_m
-    nt.float64,  # dy_m
-    nt.int64,  # start
-    nt.int64,  # goal
+_GRAPH_TYPE = nt.Tuple(  # type: ignore[no-untyped-call]  # numba's stubs leave Tuple untyped
+    (_RO_F64, nt.float64, nt.float64, _RO_U8, _RO_I64, _RO_I64, nt.int64, nt.float64, nt.float64)
 )
+_ASTAR_SIGNATURE = nt.int64[::1](_GRAPH_TYPE, nt.boolean[::1], nt.int64, nt.int64)
 
 
 def _compiled(signature: Any = None) -> Callable[[_F], _F]:
@@ -78,16 +73,8 @@ def edge_weight(
 
 @_compiled()
 def _expand(
-    z_m: FloatArray,
-    z_min_m: float,
-    alpha: float,
-    edge_bits: NDArray[np.uint8],
+    graph: GridGraph,
     closed: NDArray[np.bool_],
-    slot_x: IntArray,
-    slot_y: IntArray,
-    nx: int,
-    dx_m: float,
-    dy_m: float,
     goal: int,
     dist: FloatArray,
     arrival: NDArray[np.uint8],
@@ -99,6 +86,7 @@ def _expand(
     the heap is empty (0), or it may not hold one more node's 8 pushes (returns its size: the
     caller grows it and calls again). The arrays are never replaced here, which keeps numba's
     loop free of reference counting."""
+    z_m, z_min_m, alpha, edge_bits, slot_x, slot_y, nx, dx_m, dy_m = graph
     step_sq = np.empty(8, dtype=np.float64)
     offset = np.empty(8, dtype=np.int64)
     for k in range(8):
@@ -162,20 +150,7 @@ def _expand(
 
 
 @_compiled(_ASTAR_SIGNATURE)
-def astar(
-    z_m: FloatArray,
-    z_min_m: float,
-    alpha: float,
-    edge_bits: NDArray[np.uint8],
-    closed: NDArray[np.bool_],
-    slot_x: IntArray,
-    slot_y: IntArray,
-    nx: int,
-    dx_m: float,
-    dy_m: float,
-    start: int,
-    goal: int,
-) -> IntArray:
+def astar(graph: GridGraph, closed: NDArray[np.bool_], start: int, goal: int) -> IntArray:
     """The nodes of a minimum-cost path ``start -> goal``, in order (empty if there is none).
 
     A* with ``H(v) = HEURISTIC_SHRINK * sqrt(L(v)^2 + (z_v - z_goal)^2)``, ``L`` the octile
@@ -188,7 +163,7 @@ def astar(
     pops a closed node and is skipped), doubled whenever :func:`_expand` asks; the goal's first
     pop ends the search.
     """
-    n = z_m.size
+    n = graph[0].size
     dist = np.zeros(n, dtype=np.float64)
     arrival = np.zeros(n, dtype=np.uint8)
     keys = np.empty(_HEAP_START, dtype=np.float64)
@@ -197,31 +172,14 @@ def astar(
     keys[0], nodes[0] = 0.0, start
     size = 1
     while True:
-        size = _expand(
-            z_m,
-            z_min_m,
-            alpha,
-            edge_bits,
-            closed,
-            slot_x,
-            slot_y,
-            nx,
-            dx_m,
-            dy_m,
-            goal,
-            dist,
-            arrival,
-            keys,
-            nodes,
-            size,
-        )
+        size = _expand(graph, closed, goal, dist, arrival, keys, nodes, size)
         if size <= 0:
             break
         keys = np.concatenate((keys, np.empty(keys.size, dtype=np.float64)))
         nodes = np.concatenate((nodes, np.empty(nodes.size, dtype=np.int64)))
     if size == 0:
         return np.empty(0, dtype=np.int64)
-    offset = slot_y * nx + slot_x
+    offset = graph[5] * graph[6] + graph[4]
     count = 1
     v = goal
     while v != start:
@@ -237,20 +195,10 @@ def astar(
 
 
 @_compiled()
-def csr_fill(
-    z_m: FloatArray,
-    z_min_m: float,
-    alpha: float,
-    edge_bits: NDArray[np.uint8],
-    slot_x: IntArray,
-    slot_y: IntArray,
-    nx: int,
-    dx_m: float,
-    dy_m: float,
-    indptr: NDArray[np.int32],
-) -> tuple[FloatArray, NDArray[np.int32]]:
+def csr_fill(graph: GridGraph, indptr: NDArray[np.int32]) -> tuple[FloatArray, NDArray[np.int32]]:
     """The CSR weights and column indices of every edge in ``edge_bits``, row by row in slot
     order (sorted columns when the slots ascend in node offset); compiled on first use."""
+    z_m, z_min_m, alpha, edge_bits, slot_x, slot_y, nx, dx_m, dy_m = graph
     data = np.empty(indptr[-1], dtype=np.float64)
     indices = np.empty(indptr[-1], dtype=np.int32)
     for u in range(z_m.size):
