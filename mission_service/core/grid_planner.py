@@ -22,9 +22,10 @@ Minkowski's inequality ``sum_e sqrt(l_e^2 + dz_e^2) >= sqrt((sum l_e)^2 + (sum |
 the 3-D length of any path is at least ``sqrt(L^2 + dz^2)``; its cost is no less, as the factor
 ``1 + alpha (h_i + h_j) / 2 >= 1``. ``H`` is consistent (``H(u) <= C_uv + H(v)``: ``L`` and
 ``|dz|`` obey the triangle inequality and ``sqrt(L_uv^2 + dz_uv^2)`` is the edge's length), and
-the factor ``1 - 1e-9`` keeps it so by a margin far above the rounding of the sums, so the first
-time the goal leaves the heap its distance is the optimum. A node leaves the heap at most once
-(lazy deletion: stale entries are skipped).
+the factor ``1 - 1e-9`` keeps it so by a margin of ``1e-9 C_uv``, above the rounding of the
+sums ``g + H`` while they stay below ``1e6 C_uv`` (beyond, an error stays at the level of that
+rounding), so the first time the goal leaves the heap its distance is the optimum. A node leaves
+the heap at most once (lazy deletion: stale entries are skipped).
 
 Removed nodes:
 
