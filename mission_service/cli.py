@@ -120,7 +120,8 @@ def _cmd_plan(args: argparse.Namespace) -> int:
         raise InputError("--alpha: must be >= 0")
     if args.max_cells < 4:
         raise InputError("--max-cells: must be at least 4")
-    blocks = load_world(Path(args.obstacles)).blocks if args.obstacles else ()
+    world = load_world(Path(args.obstacles)) if args.obstacles else None
+    blocks = world.blocks if world is not None else ()
     plans: list[tuple[Any, float]] = []
     terrain = None
     if args.planner == "grid":
@@ -133,13 +134,20 @@ def _cmd_plan(args: argparse.Namespace) -> int:
     frame = _plan_frame(args, terrain)
     start, goal, zones = _plan_points(args, frame, 3 if args.planner == "visibility" else 2)
     if terrain is None:
-        from mission_service.core.visibility import plan_visibility
+        from mission_service.core.visibility import VisibilityPlanner
 
+        if not args.clearance_m >= 0.0:
+            raise InputError("--clearance-m: must be >= 0")
+        bounds = world.bounds if world is not None else None
+        clearance = args.clearance_m
+        visibility = VisibilityPlanner(
+            blocks, standoff_m=clearance, lift_m=clearance, bounds=bounds
+        )
         s3 = (start[0], start[1], start[2] if len(start) > 2 else 0.0)
         g3 = (goal[0], goal[1], goal[2] if len(goal) > 2 else 0.0)
         for alpha in alphas:
             t0 = time.perf_counter()
-            path = plan_visibility(s3, g3, blocks, alpha)
+            path = visibility.plan(s3, g3, alpha, zones)
             plans.append((path, (time.perf_counter() - t0) * 1e3))
     else:
         from mission_service.core.grid_planner import GridPlanner
@@ -164,7 +172,14 @@ def _cmd_plan(args: argparse.Namespace) -> int:
 
         geojson = plan_geojson(frame, [p for p, _ in plans], zones, blocks)
         _write_text("--geojson", Path(args.geojson), json.dumps(geojson, indent=1) + "\n")
-    if args.png:
+    if args.png and terrain is None:
+        from mission_service.plots import plot_visibility_graph
+
+        margins = visibility.obstacles if clearance > 0.0 else ()
+        graph = visibility.graph(s3, g3, zones)
+        paths = [p for p, _ in plans]
+        plot_visibility_graph(Path(args.png), graph, paths, blocks, zones, margins, clearance)
+    elif args.png:
         from mission_service.plots import plot_plans_top
 
         plot_plans_top(Path(args.png), terrain, [p for p, _ in plans], zones, blocks)
@@ -196,13 +211,30 @@ def _cmd_terrain_generate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _scripted_threat(text: str) -> Any:
+    """``X,Y,R@T``: a threat of radius R at (X, Y) reported T s after the track phase begins."""
+    from mission_service.simulate import ScriptedThreat
+
+    where, at, when = text.partition("@")
+    if not at:
+        raise InputError(f"--threat: '{text}' is not X,Y,R@T")
+    x, y, radius = _floats(where, 3, 3, "--threat")
+    (after,) = _floats(when, 1, 1, "--threat")
+    if radius <= 0.0:
+        raise InputError(f"--threat: '{text}': the radius must be positive")
+    if after < 0.0:
+        raise InputError(f"--threat: '{text}': the time must be >= 0")
+    return ScriptedThreat(x, y, radius, after)
+
+
 def _cmd_simulate(args: argparse.Namespace) -> int:
     from mission_service.adapters.flight_log import FlightLogWriter, write_summary
     from mission_service.config import load_config
     from mission_service.simulate import run_offline
 
     cfg = load_config(Path(args.config))
-    result = run_offline(cfg, model=args.model)
+    threats = tuple(_scripted_threat(text) for text in args.threat)
+    result = run_offline(cfg, model=args.model, threats=threats)
     log_path = Path(args.log)
     with FlightLogWriter(log_path) as log:
         log.write_all(result.rows)
@@ -320,8 +352,10 @@ def _cmd_status(args: argparse.Namespace) -> int:
 def _cmd_report(args: argparse.Namespace) -> int:
     from mission_service.report import write_guidance_figures, write_report
 
-    written = write_report(Path(args.log), Path(args.out))
-    if not args.skip_guidance:
+    if args.log is None and not args.guidance:
+        raise InputError("report: give a flight log, --guidance, or both")
+    written = [] if args.log is None else write_report(Path(args.log), Path(args.out))
+    if args.guidance:
         written += write_guidance_figures(Path(args.out))
     for p in written:
         print(p)
@@ -371,6 +405,14 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--model", choices=("ideal", "rigid"), default="ideal")
     s.add_argument("--log", default="out/sim/flight.csv")
     s.add_argument("--summary", default="out/sim/summary.json")
+    s.add_argument(
+        "--threat",
+        action="append",
+        default=[],
+        metavar="X,Y,R@T",
+        help="a threat of radius R m at (X, Y) reported T s after the track phase begins "
+        "(repeatable)",
+    )
     s.set_defaults(func=_cmd_simulate)
 
     run = sub.add_parser("run", help="the daemon: fly the mission over MAVLink")
@@ -424,11 +466,14 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--vehicle", help="vehicle id (default: the config's [vehicle] id)")
     st.set_defaults(func=_cmd_status)
 
-    r = sub.add_parser("report", help="plots of a flight log")
-    r.add_argument("log")
+    r = sub.add_parser("report", help="plots of a flight log (and the chapter-4 experiments)")
+    r.add_argument("log", nargs="?", help="flight.csv (its summary.json beside it)")
     r.add_argument("--out", default="out/report")
     r.add_argument(
-        "--skip-guidance", action="store_true", help="leave out the VTP/NLGL Figs. 4.2-4.6"
+        "--guidance", action="store_true", help="also run the VTP/NLGL Figs. 4.2-4.6 (ch. 4)"
+    )
+    r.add_argument(
+        "--skip-guidance", action="store_true", help="accepted for compatibility: the default"
     )
     r.set_defaults(func=_cmd_report)
     return parser

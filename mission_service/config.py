@@ -47,7 +47,8 @@ class VehicleConfig(_Section):
     does not answer MPC_THR_HOVER / MOT_THST_HOVER, or the value used with
     ``hover_thrust_source = "config"``."""
     hover_thrust_source: Literal["autopilot", "config"] = "autopilot"
-    """Where the hover thrust comes from: the autopilot's parameter (default) or ``hover_thrust``."""
+    """Where the hover thrust comes from: the autopilot's parameter (default) or
+    ``hover_thrust``."""
 
 
 class GeoPoint(_Section):
@@ -89,6 +90,9 @@ class MissionConfig(_Section):
 
     terrain: Path | None = None
     obstacles: Path | None = None
+    planner: Literal["grid", "visibility"] = "grid"
+    """The route source: the terrain grid (thesis ch. 6) or the visibility graph among the
+    buildings of ``obstacles`` (ch. 5), flown over the surface of terrain and buildings."""
     origin: GeoPoint | None = None
     """Georeferences a terrain without a CRS (the centre of its south-west cell), or moves the
     world origin of one with a CRS."""

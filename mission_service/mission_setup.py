@@ -116,7 +116,7 @@ class MissionSetup:
                 "mavlink": self.cfg.mavlink.model_copy(update={"autopilot": flavour}),
             }
         )
-        return _assemble(cfg, self.terrain, self.blocks)
+        return _assemble(cfg, self.terrain, self.blocks, self.route.bounds)
 
     def controller(self) -> FlightController:
         """A fresh controller (MPC set up once, here)."""
@@ -181,7 +181,8 @@ def load_mission(cfg: Config) -> MissionSetup:
         }
     )
     cfg = cfg.model_copy(update={"mission": m})
-    blocks = load_world(m.obstacles).blocks if m.obstacles else ()
+    world = load_world(m.obstacles) if m.obstacles else None
+    blocks = world.blocks if world is not None else ()
     for name, xy in (("start", m.start), ("goal", m.goal), ("home", m.home_xy)):
         if xy is None:
             continue
@@ -192,11 +193,20 @@ def load_mission(cfg: Config) -> MissionSetup:
                 f"mission.{name}: ({x}, {y}) is outside the terrain "
                 f"[{xmin}, {xmax}] x [{ymin}, {ymax}]"
             )
-    return _assemble(cfg, terrain, blocks)
+    if m.planner == "visibility":
+        terrain = terrain.with_blocks(blocks)
+    return _assemble(cfg, terrain, blocks, None if world is None else world.bounds)
 
 
-def _assemble(cfg: Config, terrain: Terrain, blocks: tuple[Block, ...]) -> MissionSetup:
-    """The MPC, flatness and route parameters of a (resolved) config."""
+def _assemble(
+    cfg: Config, terrain: Terrain, blocks: tuple[Block, ...], bounds: Block | None
+) -> MissionSetup:
+    """The MPC, flatness and route parameters of a (resolved) config.
+
+    With ``[mission] planner = "visibility"`` the terrain is the surface of terrain and buildings
+    (:meth:`Terrain.with_blocks`): the floor of the director's own maneuvers, the ground of the
+    simulated plants and the log's ``terrain_z`` are then the roofs over the buildings.
+    """
     m = cfg.mission
     mpc = mpc_params(cfg)
     flatness = FlatnessParams(
@@ -212,5 +222,12 @@ def _assemble(cfg: Config, terrain: Terrain, blocks: tuple[Block, ...]) -> Missi
         acc_z_max_m_s2=mpc.acc_z_max_m_s2,
         jerk_max_m_s3=mpc.jerk_max_m_s3,
     )
-    route = RouteSettings(alpha=m.alpha, clearance_m=m.clearance_m, limits=limits, blocks=blocks)
+    route = RouteSettings(
+        alpha=m.alpha,
+        clearance_m=m.clearance_m,
+        limits=limits,
+        blocks=blocks,
+        planner=m.planner,
+        bounds=bounds,
+    )
     return MissionSetup(cfg, terrain, blocks, mpc, flatness, route)

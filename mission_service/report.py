@@ -1,9 +1,11 @@
-"""``mission-service report``: the thesis's flight figures (Figs. 6.3-6.7) from a flight log, and
-the guidance figures of chapter 4 (Figs. 4.2-4.6), as PNG files (matplotlib, Agg, headless).
+"""``mission-service report``: the thesis's flight figures (Figs. 5.2, 6.3-6.7) from a flight log,
+and on request (``--guidance``) the guidance figures of chapter 4 (Figs. 4.2-4.6), as PNG files
+(matplotlib, Agg, headless).
 
 Inputs: the flight log CSV (:func:`~mission_service.adapters.flight_log.read_flight_log`) and,
 when present, the ``summary.json`` beside it: ``plans`` (every plan version's waypoints),
-``threats`` (disks with their receipt time), ``terrain`` (a path or ``"bundled"``) and optionally
+``threats`` (disks with their receipt time), ``terrain`` (a path or ``"bundled"``),
+``obstacles`` (the world file of the buildings, a path or null) and optionally
 ``limits`` (the fields of :class:`~mission_service.core.metrics.Limits`; absent ones take the
 defaults of Table 3.1: jerk 70 m/s^3, the thrust-derived acceleration boxes of eq. 3.6, the
 default clearance). Without a summary or terrain the figures that need only the log are still
@@ -12,13 +14,17 @@ terrain surface. A bad log or a malformed summary is an :class:`InputError`.
 
 Figures:
 
+- ``fig5_2_urban3d.png`` (only with buildings): the buildings (green cuboids), the desired 3-D
+  trajectory (the reference, black dots), the planned path (blue dashed), the flown track (red),
+  start (*) and goal (o).
 - ``fig6_3_path3d.png``: terrain surface, planned path(s) (blue), flown track (red), start (*)
   and goal (o).
 - ``fig6_4_error_jerk.png``: the distance error ``e = |p - p_ref|`` and the commanded jerk per
   axis with the bound ``|j| <= jerk_max`` (eq. 3.4), phases shaded, threat receipts marked.
 - ``fig6_5_error_acc.png``: ``e`` and the commanded acceleration with the boxes of eq. (3.6).
 - ``fig6_6_threat_top.png`` / ``fig6_7_threat_3d.png`` (only with threats): old plans (blue
-  dashed), the last plan (blue), the flown track (red), each threat disk (magenta) and centre (*).
+  dashed), the last plan (blue), the flown track (red), each threat disk (magenta) and centre (*),
+  the buildings if any.
 - ``clearance.png``: ``z - terrain_z`` with the clearance line (eq. 3.7) and the histogram of
   the MPC step time ``solve_us`` over the ``track`` rows.
 - :func:`write_guidance_figures`: ``fig4_2_vtp_line.png`` ... ``fig4_6_nlgl_sine.png``, the
@@ -38,6 +44,7 @@ import numpy as np
 
 from mission_service.adapters.flight_log import read_flight_log
 from mission_service.adapters.terrain_files import BUNDLED_TERRAIN, load_terrain
+from mission_service.adapters.world_files import load_world
 from mission_service.config import MissionConfig
 from mission_service.core.guidance import (
     GuidanceLaw,
@@ -53,8 +60,14 @@ from mission_service.core.metrics import Limits, LogRow, ThreatRecord
 from mission_service.core.mpc import MpcParams
 from mission_service.core.terrain import Terrain
 from mission_service.errors import InputError
-from mission_service.plots import draw_top_background, pyplot
-from mission_service.types import FloatArray, NoFlyZone
+from mission_service.plots import (
+    block_corners,
+    draw_blocks_3d,
+    draw_top_background,
+    equal_aspect_3d,
+    pyplot,
+)
+from mission_service.types import Block, FloatArray, NoFlyZone
 
 DEFAULT_DPI = 110
 _PHASE_COLOURS = {"takeoff": "tab:grey", "hold": "tab:green", "land": "tab:orange"}
@@ -120,6 +133,7 @@ class ReportInputs:
     threats: tuple[ThreatRecord, ...]
     terrain: Terrain | None
     limits: Limits
+    blocks: tuple[Block, ...] = ()
 
 
 def default_limits() -> Limits:
@@ -206,6 +220,19 @@ def _summary_terrain(raw: Any, summary_path: Path) -> Terrain | None:
     return load_terrain(path) if path.is_file() else None
 
 
+def _summary_blocks(raw: Any, summary_path: Path) -> tuple[Block, ...]:
+    """The buildings of the world file ``raw`` names (relative: to the summary's folder); none
+    when it is null or not there."""
+    if raw is None:
+        return ()
+    if not isinstance(raw, str):
+        raise InputError(f"{summary_path}: obstacles: expected a path or null")
+    path = Path(raw)
+    if not path.is_absolute():
+        path = summary_path.parent / path
+    return load_world(path).blocks if path.is_file() else ()
+
+
 def load_report_inputs(log_path: Path) -> ReportInputs:
     """Read the log, the ``summary.json`` beside it (if any) and the terrain it names (if found).
 
@@ -231,6 +258,7 @@ def load_report_inputs(log_path: Path) -> ReportInputs:
         threats=_parse_threats(summary.get("threats", []), source),
         terrain=_summary_terrain(summary.get("terrain"), summary_path),
         limits=_parse_limits(summary.get("limits"), source),
+        blocks=_summary_blocks(summary.get("obstacles"), summary_path),
     )
 
 
@@ -376,10 +404,39 @@ def _axes_3d(plt: Any, size: tuple[float, float]) -> tuple[Any, Any]:
 # -- flight figures --------------------------------------------------------------------------
 
 
+def _ground_z(inputs: ReportInputs) -> float:
+    """Where the buildings are drawn from: the terrain's lowest height (else the logged one)."""
+    if inputs.terrain is not None:
+        return inputs.terrain.min_height_m
+    return float(np.nanmin(inputs.series.terrain_z_m))
+
+
+def _fig_urban3d(inputs: ReportInputs, out: Path, dpi: int) -> Path:
+    """Fig. 5.2: the buildings, the desired 3-D trajectory (black dots) and the flight (red)."""
+    plt = pyplot()
+    fig, ax = _axes_3d(plt, (9, 7))
+    s = inputs.series
+    draw_blocks_3d(ax, inputs.blocks, _ground_z(inputs))
+    tracked = np.array([p in ("track", "hold") for p in s.phase], dtype=bool)
+    ref = s.reference_m[tracked] if tracked.any() else s.reference_m
+    step = max(1, ref.shape[0] // 400)
+    ax.plot(*ref[::step].T, "k.", ms=2.5, label="desired 3-D trajectory (reference)")
+    if inputs.plans:
+        w = inputs.plans[-1].waypoints_m
+        ax.plot(*w.T, "b--", lw=0.8, marker="o", ms=3, label="planned path (visibility graph)")
+    _track(ax, inputs, three_d=True)
+    _start_goal(ax, inputs, three_d=True)
+    equal_aspect_3d(ax, np.vstack([s.position_m, block_corners(inputs.blocks, _ground_z(inputs))]))
+    ax.legend(loc="upper left", fontsize=7)
+    ax.set_title("Fig. 5.2: desired 3-D trajectory (black dots), UAV with MPC (red line)")
+    return _save(fig, out, dpi)
+
+
 def _fig_path3d(inputs: ReportInputs, out: Path, dpi: int) -> Path:
     plt = pyplot()
     fig, ax = _axes_3d(plt, (8, 6))
     _terrain_surface(ax, inputs)
+    draw_blocks_3d(ax, inputs.blocks, _ground_z(inputs))
     _plans(ax, inputs, three_d=True, split_last=False)
     _track(ax, inputs, three_d=True)
     _start_goal(ax, inputs, three_d=True)
@@ -443,7 +500,7 @@ def _zones(inputs: ReportInputs) -> list[NoFlyZone]:
 def _fig_threat_top(inputs: ReportInputs, out: Path, dpi: int) -> Path:
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(7, 6))
-    draw_top_background(ax, inputs.terrain, _zones(inputs), ())
+    draw_top_background(ax, inputs.terrain, _zones(inputs), inputs.blocks)
     _plans(ax, inputs, three_d=False, split_last=True)
     _track(ax, inputs, three_d=False)
     _start_goal(ax, inputs, three_d=False)
@@ -456,6 +513,7 @@ def _fig_threat_3d(inputs: ReportInputs, out: Path, dpi: int) -> Path:
     plt = pyplot()
     fig, ax = _axes_3d(plt, (8, 6))
     _terrain_surface(ax, inputs)
+    draw_blocks_3d(ax, inputs.blocks, _ground_z(inputs))
     z = inputs.series.position_m[:, 2]
     z_lo = inputs.terrain.min_height_m if inputs.terrain else float(np.nanmin(z))
     z_hi = float(np.nanmax(z)) + 2.0
@@ -518,10 +576,14 @@ def _fig_clearance(inputs: ReportInputs, out: Path, dpi: int) -> Path:
 def write_report(log_path: Path, out_dir: Path, *, dpi: int = DEFAULT_DPI) -> list[Path]:
     """Write the flight figures of ``log_path`` into ``out_dir``; returns the files written.
 
-    The threat figures (6.6, 6.7) are written only when the summary lists threats.
+    The threat figures (6.6, 6.7) are written only when the summary lists threats, Fig. 5.2
+    only when it names a world file with buildings.
     """
     inputs = load_report_inputs(log_path)
-    written = [
+    written = (
+        [] if not inputs.blocks else [_fig_urban3d(inputs, out_dir / "fig5_2_urban3d.png", dpi)]
+    )
+    written += [
         _fig_path3d(inputs, out_dir / "fig6_3_path3d.png", dpi),
         _fig_error_and(inputs, out_dir / "fig6_4_error_jerk.png", dpi, "jerk"),
         _fig_error_and(inputs, out_dir / "fig6_5_error_acc.png", dpi, "acc"),

@@ -295,6 +295,7 @@ def run_offline(
         ],
         "events": [e.as_dict() for e in run.events],
         "terrain": str(cfg.mission.terrain) if cfg.mission.terrain else "bundled",
+        "obstacles": str(cfg.mission.obstacles) if cfg.mission.obstacles else None,
     }
     if recorder is not None:
         summary = recorder.close(extra)

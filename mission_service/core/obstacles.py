@@ -186,6 +186,31 @@ def buildings(blocks: Sequence[Block]) -> list[tuple[int, ...]]:
     return sorted(tuple(g) for g in groups.values())
 
 
+def grown_footprints(blocks: Sequence[Block], margin_m: float) -> tuple[Block, ...]:
+    """The blocks with their footprints grown by ``margin_m`` on every side (tops unchanged):
+    the configuration space of a point that keeps ``margin_m`` from every wall."""
+    m = float(margin_m)
+    return tuple(
+        Block(b.xmin_m - m, b.xmax_m + m, b.ymin_m - m, b.ymax_m + m, b.zmin_m, b.zmax_m)
+        for b in blocks
+    )
+
+
+def segments_cross_footprints(
+    p0_xy_m: ArrayLike, p1_xy_m: ArrayLike, blocks: Sequence[Block]
+) -> BoolArray:
+    """``(M, B)``: whether the horizontal segment ``m`` passes through the open interior of the
+    footprint of block ``b`` (its top ignored): :func:`segments_enter_blocks` on the segments
+    carried below every top."""
+    p0 = np.asarray(p0_xy_m, dtype=np.float64).reshape(-1, 2)
+    p1 = np.asarray(p1_xy_m, dtype=np.float64).reshape(-1, 2)
+    if not blocks:
+        return np.zeros((p0.shape[0], 0), dtype=np.bool_)
+    below = min(b.zmax_m for b in blocks) - 1.0
+    z = np.full((p0.shape[0], 1), below)
+    return segments_enter_blocks(np.hstack([p0, z]), np.hstack([p1, z]), blocks)
+
+
 def footprint_mask(x_m: ArrayLike, y_m: ArrayLike, blocks: Sequence[Block]) -> BoolArray:
     """True where ``(x, y)`` lies inside or on a block's footprint (closed rectangles)."""
     x = np.asarray(x_m, dtype=np.float64)

@@ -5,17 +5,24 @@ Cell ``(ix, iy)`` has its centre at ``x = origin_x_m + ix * dx_m``, ``y = origin
 for every terrain the project loads). Row 0 of ``heights_m`` is the south edge; it is indexed
 ``[iy, ix]``. Between cell centres the height is the bilinear interpolation of the four cells
 around the point. ``geo`` places a georeferenced world on WGS84 (None: a local world).
+
+:class:`Surface` is a terrain with cuboid buildings standing on it (:meth:`Terrain.with_blocks`):
+the floor a vehicle flying over and between them must stay above.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from collections.abc import Sequence
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from mission_service.errors import InputError
-from mission_service.types import FloatArray, GeoReference
+from mission_service.types import Block, FloatArray, GeoReference
+
+SURFACE_CHUNK = 1 << 20
+"""Point-block pairs a :class:`Surface` tests per vectorised batch (bounds the temporaries)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -152,6 +159,64 @@ class Terrain:
             for ay in _corner_candidates(y, r, self.origin_y_m, self.dy_m):
                 out = np.maximum(out, self.height_at(ax, ay))
         return out
+
+    def with_blocks(self, blocks: Sequence[Block]) -> Surface:
+        """This terrain with the blocks standing on it (:class:`Surface`)."""
+        grid = {f.name: getattr(self, f.name) for f in fields(Terrain) if f.init}
+        return Surface(**grid, blocks=tuple(blocks))
+
+
+@dataclass(frozen=True, eq=False)
+class Surface(Terrain):
+    """A terrain with cuboid buildings on it: the height of the world's surface.
+
+    ``S(x, y) = max(H(x, y), max {zmax_b : (x, y) in the closed footprint of block b})``, H the
+    bilinear terrain; the grid, its validity and everything the planners read from it are the
+    terrain's. :meth:`max_height_within` is exact, as the terrain's: the max of ``S`` over a
+    square is the terrain's max there or the top of a block whose closed footprint meets the
+    closed square. So a floor derived from it (eq. 3.7) is the buildings' tops over their
+    footprints and the terrain elsewhere, with vertical walls.
+    """
+
+    blocks: tuple[Block, ...] = ()
+
+    def with_blocks(self, blocks: Sequence[Block]) -> Surface:
+        """The same surface with the blocks it does not hold yet added."""
+        known = set(self.blocks)
+        return super().with_blocks(self.blocks + tuple(b for b in blocks if b not in known))
+
+    def height_at(self, x_m: ArrayLike, y_m: ArrayLike) -> FloatArray:
+        """``S(x, y)``: the terrain's bilinear height, or the top of a block over it."""
+        return self._with_tops(x_m, y_m, 0.0, super().height_at(x_m, y_m))
+
+    def max_height_within(self, x_m: ArrayLike, y_m: ArrayLike, radius_m: float) -> FloatArray:
+        """Exact max of ``S`` over the squares ``|x' - x| <= r, |y' - y| <= r``."""
+        r = max(float(radius_m), 0.0)
+        return self._with_tops(x_m, y_m, r, super().max_height_within(x_m, y_m, r))
+
+    def _with_tops(
+        self, x_m: ArrayLike, y_m: ArrayLike, r: float, terrain_m: FloatArray
+    ) -> FloatArray:
+        """``terrain_m`` raised to the top of every block whose closed footprint meets the
+        square of half-side ``r`` around each point."""
+        if not self.blocks:
+            return terrain_m
+        x, y = np.broadcast_arrays(
+            np.asarray(x_m, dtype=np.float64), np.asarray(y_m, dtype=np.float64)
+        )
+        shape = terrain_m.shape
+        px, py, out = x.reshape(-1), y.reshape(-1), terrain_m.reshape(-1).copy()
+        box = np.array([[b.xmin_m, b.xmax_m, b.ymin_m, b.ymax_m, b.zmax_m] for b in self.blocks])
+        step = max(1, SURFACE_CHUNK // box.shape[0])
+        for lo in range(0, px.size, step):
+            cx, cy = px[lo : lo + step, None], py[lo : lo + step, None]
+            meets = (
+                (cx + r >= box[:, 0]) & (cx - r <= box[:, 1])
+                & (cy + r >= box[:, 2]) & (cy - r <= box[:, 3])
+            )  # fmt: skip
+            tops = np.where(meets, box[:, 4], -np.inf).max(axis=1)
+            out[lo : lo + step] = np.maximum(out[lo : lo + step], tops)
+        return out.reshape(shape)
 
 
 def _corner_candidates(c: FloatArray, r: float, origin: float, step: float) -> list[FloatArray]:

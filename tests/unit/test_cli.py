@@ -166,7 +166,7 @@ def test_visibility_planner_in_the_urban_world(capsys: pytest.CaptureFixture[str
     assert any(_segment_enters(start, goal, b) for b in blocks)  # the straight line is blocked
     doc = _plan(
         capsys, "--planner", "visibility", "--obstacles", str(URBAN), "--start", "1,1",
-        "--goal", "38,38,0", "--alpha", "0",
+        "--goal", "38,38,0", "--alpha", "0", "--clearance-m", "0",
     )  # fmt: skip
     assert doc["planner"] == "visibility" and "nodes" not in doc
     wp = np.array(doc["waypoints"])

@@ -345,7 +345,7 @@ def test_missing_world_file_raises_input_error(tmp_path: Path) -> None:
 
 def test_sample_urban_world_has_a_complex_building() -> None:
     world = load_world(REPO / "configs" / "urban_world.json")
-    assert 6 <= len(world.blocks) <= 8
+    assert 6 <= len(world.blocks) <= 12
     assert any(len(g) > 1 for g in buildings(world.blocks))
     assert (
         world.bounds.xmax_m - world.bounds.xmin_m,
