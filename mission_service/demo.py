@@ -30,7 +30,7 @@ from mission_service.mission_setup import load_mission
 from mission_service.service import MissionService, install_signal_handlers
 
 DEMO_THREAT_ID = "demo-threat"
-DEMO_THREAT_RADIUS_M = 6.0
+DEMO_THREAT_RADIUS_M = 10.0
 PUBLISH_AFTER_FRACTION = 0.3
 THREAT_AT_FRACTION = 0.6
 

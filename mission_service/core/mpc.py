@@ -17,7 +17,12 @@ Cost forms (``MpcParams.cost``):
   0.05 s it drifts away, 68 m after 30 s (the "tracking" form: 0.1 mm). The reason: only position
   is penalised, over 0.5 s, and nothing past the horizon, so each solve happily ends the horizon
   with a large velocity/acceleration that the next solve has to fight; the receding-horizon loop
-  of a third-order integrator with that short horizon is unstable. The form is kept for
+  of a third-order integrator with that short horizon is unstable. Exactly: unconstrained, the
+  closed loop of the first jerk (``mission_service.core.mpc_stability``, measured on this
+  tracker; ``scripts/mpc_stability.py`` prints the table) has spectral radius 1.042 at dt =
+  0.1 s, 0.983 at 0.12 s and 0.776 at 0.2 s when the solve is applied every dt: eq. (3.1) is
+  unstable for dt below about 0.115 s (0.110 s with the solve applied at 50 Hz) and stable
+  above it. The project's dt = 0.1 s therefore needs the tracking cost. The form is kept for
   comparison only.
 * ``"tracking"`` (default): ``sum_{k=1..Np-1} e[k]^T Q e[k] + e[Np]^T P_f e[Np]
   + gamma sum_{k=0..Np-1} (j[k] - j_ref[k])^2`` with ``e = x - x_ref`` (position, velocity and

@@ -1,6 +1,7 @@
 """``simulate`` on the bundled mission: every constraint on every row, against oracles here.
 
-The bounds are recomputed in this file from Table 3.1 and the thrust limit (3.2); the corridor is
+The bounds are recomputed in this file from Table 3.1 and the thrust limit (3.2) (the acceleration
+boxes the MPC enforces, not Table 3.1's 20 m/s^2); the corridor is
 the horizontal distance from the planned polyline computed here segment by segment; the height
 above terrain is the log's own position against scipy's bilinear interpolation of the grid.
 """
@@ -15,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from scipy.interpolate import RegularGridInterpolator
+from scipy.optimize import brentq
 
 from mission_service.config import Config, load_config
 from mission_service.core.metrics import LogRow
@@ -46,6 +48,14 @@ def _distance_to_polyline(xy: np.ndarray, poly: np.ndarray) -> float:
     return best
 
 
+def _thrust_box_m_s2(f_max: float) -> float:
+    """The largest ``s`` with the corner ``(s, s, s)`` of the box inside the thrust limit (3.2),
+    ``2 s^2 + (g + s)^2 = f_max^2``, found numerically: 7.07 m/s^2 at f_max = 2 g (Table 3.1's
+    20 m/s^2 is never reached)."""
+    g = GRAVITY_M_S2
+    return float(brentq(lambda s: 2 * s * s + (g + s) ** 2 - f_max**2, 0.0, f_max))
+
+
 def _tracked(rows: list[LogRow]) -> list[LogRow]:
     return [r for r in rows if r.phase in ("track", "hold")]
 
@@ -54,10 +64,11 @@ def _check_every_row(result: OfflineResult, cfg: Config) -> None:
     rows = result.rows
     terrain = load_mission(cfg).terrain
     g, f_max = GRAVITY_M_S2, GRAVITY_M_S2 / cfg.vehicle.hover_thrust
+    box = _thrust_box_m_s2(f_max)
     for r in rows:
         assert max(abs(r.jx), abs(r.jy), abs(r.jz)) <= 70.0 + 1e-6  # (3.4)
-        assert max(abs(r.ax), abs(r.ay)) <= 20.0 + 1e-6  # (3.6)
-        assert r.az >= 5.0 - g - 1e-6  # f_min - g (3.6)
+        assert max(abs(r.ax), abs(r.ay)) <= box + 1e-6  # (3.6), the box the MPC enforces
+        assert 5.0 - g - 1e-6 <= r.az <= box + 1e-6  # f_min - g (3.6)
         thrust = math.sqrt(r.ax**2 + r.ay**2 + (r.az + g) ** 2)
         assert 5.0 - 1e-6 <= thrust <= f_max + 1e-6  # (3.2)
         assert 0.0 <= r.thrust <= 1.0

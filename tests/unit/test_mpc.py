@@ -14,6 +14,7 @@ import mission_service.core.mpc as mpc_module
 from mission_service.config import Config
 from mission_service.core.estimator import DisturbanceObserver
 from mission_service.core.mpc import MpcInput, MpcParams, MpcTracker
+from mission_service.core.mpc_stability import closed_loop_spectral_radius, unconstrained_gain
 from mission_service.mission_setup import mpc_params
 from mission_service.types import GRAVITY_M_S2, FloatArray, ReferenceWindow
 
@@ -466,3 +467,55 @@ def test_closed_form_refuses_non_finite_input() -> None:
     assert out.fallback and out.status == "non-finite input"
     with pytest.raises(ValueError, match="finite"):
         tracker.qp_data(MpcInput(np.zeros(3), np.zeros(3), np.zeros(3)), win)
+
+
+def _thesis_gain_oracle(dt: float) -> FloatArray:
+    """Eq. (3.1)'s unconstrained first jerk ``j0 = -K x0`` from the condensed least squares
+    ``min |Phi x0 + G j|^2 + gamma |j|^2`` over Np positions, built from the test's own plant."""
+    a, b = _step_matrices(dt)
+    phi = np.array([np.linalg.matrix_power(a, k)[0] for k in range(1, NP + 1)])
+    g = np.array(
+        [
+            [(np.linalg.matrix_power(a, k - 1 - i) @ b)[0] if i < k else 0.0 for i in range(NP)]
+            for k in range(1, NP + 1)
+        ]
+    )
+    k_all = np.linalg.solve(g.T @ g + 0.001 * np.eye(NP), g.T @ phi)
+    return np.asarray(k_all[0])
+
+
+def _radius(dt: float, period: float, gain: FloatArray) -> float:
+    a, b = _step_matrices(period)
+    return float(np.abs(np.linalg.eigvals(a - np.outer(b, gain))).max())
+
+
+@pytest.mark.parametrize("dt", [0.05, 0.08, 0.1, 0.11, 0.12, 0.15, 0.2, 0.3])
+def test_thesis_cost_closed_loop_radius_matches_the_least_squares_oracle(dt: float) -> None:
+    """The tracker's unconstrained gain of eq. (3.1) is the least-squares one, and its closed
+    loop (applied every dt and at 50 Hz) has the oracle's spectral radius."""
+    oracle = _thesis_gain_oracle(dt)
+    gain = unconstrained_gain(MpcParams(dt_s=dt, cost="thesis"))
+    np.testing.assert_allclose(gain, oracle, rtol=1e-7)
+    for period in (None, 0.02):
+        params = MpcParams(dt_s=dt, cost="thesis", control_period_s=period)
+        expected = _radius(dt, period or dt, oracle)
+        assert closed_loop_spectral_radius(params) == pytest.approx(expected, rel=1e-7)
+
+
+def test_thesis_cost_is_unstable_below_about_0_11_s_and_the_tracking_cost_never() -> None:
+    """Eq. (3.1) with Np = 5, gamma = 0.001 applied every dt: radius 1.042 at dt = 0.1 s (the
+    project's dt), 0.983 at 0.12 s, 0.776 at 0.2 s; it crosses 1 between 0.11 and 0.12 s. The
+    tracking cost's loop is the infinite-horizon LQR's (scipy's DARE) and stable everywhere."""
+    radius = {dt: _radius(dt, dt, _thesis_gain_oracle(dt)) for dt in (0.1, 0.11, 0.12, 0.2)}
+    assert radius[0.1] == pytest.approx(1.042, abs=5e-4)
+    assert radius[0.12] == pytest.approx(0.983, abs=5e-4)
+    assert radius[0.2] == pytest.approx(0.776, abs=5e-4)
+    assert radius[0.11] > 1.0 > radius[0.12]
+    for dt in (0.05, 0.1, 0.2, 0.3):
+        a, b = _step_matrices(dt)
+        q = np.diag([1.0, 0.1, 0.001])
+        p = scipy.linalg.solve_discrete_are(a, b[:, None], q, np.array([[0.001]]))
+        lqr = (b @ p @ a) / (0.001 + b @ p @ b)
+        np.testing.assert_allclose(unconstrained_gain(MpcParams(dt_s=dt)), lqr, rtol=1e-6)
+        assert _radius(dt, dt, lqr) < 1.0
+        assert closed_loop_spectral_radius(MpcParams(dt_s=dt, control_period_s=0.02)) < 1.0

@@ -7,6 +7,7 @@ independent encoder; georeferenced rasters are in test_georeferenced.py.
 from __future__ import annotations
 
 import math
+import pickle
 import warnings
 from pathlib import Path
 from typing import Any
@@ -21,9 +22,10 @@ from rasterio.transform import Affine
 from scipy.interpolate import RegularGridInterpolator
 
 from mission_service.adapters.terrain_files import BUNDLED_TERRAIN, load_terrain
-from mission_service.core.terrain import Terrain
+from mission_service.core.terrain import Surface, Terrain
 from mission_service.core.terrain_gen import fractal_terrain
 from mission_service.errors import InputError
+from mission_service.types import Block
 
 # ----------------------------------------------------------------------------- rasters (GDAL)
 
@@ -318,6 +320,79 @@ def test_max_height_within_bounds_dense_samples(seed: int) -> None:
         assert bound[k] >= dense.max() - 1e-12
         # And the bound is a cell value (tight at least to the touched cells' max).
         assert bound[k] <= dense.max() + slope * spacing + 1e-12
+
+
+SURFACE_BLOCKS = (
+    Block(2.0, 4.5, 1.0, 3.0, 0.0, 12.0),
+    Block(4.5, 6.0, 1.5, 2.5, 0.0, 4.0),  # touches the first: a complex building
+    Block(7.0, 7.4, 4.0, 6.5, 0.0, 1.0),  # lower than the terrain round it in places
+)
+
+
+def _surface_oracle(terrain: Terrain, px: NDArray[Any], py: NDArray[Any]) -> NDArray[Any]:
+    """max(scipy's bilinear terrain, the top of every block whose closed footprint holds the
+    point), written out here."""
+    xs = np.arange(terrain.nx) * terrain.dx_m
+    ys = np.arange(terrain.ny) * terrain.dy_m
+    out = RegularGridInterpolator((ys, xs), terrain.heights_m, method="linear")(np.c_[py, px])
+    for b in SURFACE_BLOCKS:
+        inside = (px >= b.xmin_m) & (px <= b.xmax_m) & (py >= b.ymin_m) & (py <= b.ymax_m)
+        out = np.where(inside, np.maximum(out, b.zmax_m), out)
+    return np.asarray(out)
+
+
+def _random_surface(seed: int) -> Surface:
+    rng = np.random.default_rng(seed)
+    terrain = Terrain(heights_m=rng.uniform(0.0, 3.0, size=(9, 11)), dx_m=0.9, dy_m=1.1)
+    return terrain.with_blocks(SURFACE_BLOCKS)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_surface_height_is_the_terrain_or_the_roof_over_it(seed: int) -> None:
+    surface = _random_surface(seed)
+    rng = np.random.default_rng(100 + seed)
+    px, py = rng.uniform(0.0, 9.0, 2000), rng.uniform(0.0, 8.8, 2000)
+    # and the footprints' own edges and corners (closed footprints)
+    edges = np.array([(b.xmin_m, b.ymin_m) for b in SURFACE_BLOCKS] + [(4.5, 2.0), (7.4, 6.5)])
+    px, py = np.r_[px, edges[:, 0]], np.r_[py, edges[:, 1]]
+    np.testing.assert_allclose(surface.height_at(px, py), _surface_oracle(surface, px, py))
+    # the grid the planners read is the terrain's
+    assert (surface.nx, surface.ny, surface.dx_m) == (11, 9, 0.9) and surface.valid.all()
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_surface_max_within_a_square_against_dense_samples(seed: int) -> None:
+    surface = _random_surface(seed)
+    rng = np.random.default_rng(200 + seed)
+    r = 0.45
+    cx, cy = rng.uniform(0.5, 8.5, 300), rng.uniform(0.5, 8.3, 300)
+    offsets = np.linspace(-r, r, 61)
+    spacing = offsets[1] - offsets[0]
+    ox, oy = (g.ravel() for g in np.meshgrid(offsets, offsets))
+    bound = surface.max_height_within(cx, cy, r)
+    slope = 3.0 / 0.9 + 3.0 / 1.1
+    checked = 0
+    for k in range(cx.size):
+        gaps = [
+            max(b.xmin_m - (cx[k] + r), (cx[k] - r) - b.xmax_m, b.ymin_m - (cy[k] + r),
+                (cy[k] - r) - b.ymax_m)
+            for b in SURFACE_BLOCKS
+        ]  # fmt: skip
+        if any(abs(g) < spacing for g in gaps):
+            continue  # the square grazes a footprint: no dense grid decides that
+        checked += 1
+        dense = _surface_oracle(surface, cx[k] + ox, cy[k] + oy).max()
+        assert dense - 1e-9 <= bound[k] <= dense + slope * spacing + 1e-9
+    assert checked > 200
+
+
+def test_surface_with_blocks_adds_only_new_blocks_and_survives_pickling() -> None:
+    surface = _random_surface(0)
+    again = surface.with_blocks((*SURFACE_BLOCKS[:1], Block(0.0, 1.0, 0.0, 1.0, 0.0, 2.0)))
+    assert again.blocks == (*SURFACE_BLOCKS, Block(0.0, 1.0, 0.0, 1.0, 0.0, 2.0))
+    copy = pickle.loads(pickle.dumps(surface))
+    px, py = np.linspace(0, 9, 50), np.linspace(0, 8.8, 50)
+    np.testing.assert_array_equal(copy.height_at(px, py), surface.height_at(px, py))
 
 
 def test_terrain_rejects_bad_values() -> None:
