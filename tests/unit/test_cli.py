@@ -180,6 +180,88 @@ def test_visibility_planner_in_the_urban_world(capsys: pytest.CaptureFixture[str
     assert length > float(np.linalg.norm(goal - start))
 
 
+def _disk_distance(a: np.ndarray, b: np.ndarray, centre: np.ndarray) -> float:
+    """Least horizontal distance of the segment to the centre, on 4001 samples."""
+    t = np.linspace(0.0, 1.0, 4001)[:, None]
+    return float(np.hypot(*(a[:2] + t * (b[:2] - a[:2]) - centre).T).min())
+
+
+def test_visibility_plan_honours_zones_and_clearance(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    blocks = load_world(URBAN).blocks
+    common = ["--planner", "visibility", "--obstacles", str(URBAN), "--start", "2,2",
+              "--goal", "38,2", "--alpha", "2"]  # fmt: skip
+    free = np.array(_plan(capsys, *common, "--clearance-m", "0")["waypoints"])
+    centre = np.array([20.0, 2.0])  # on the straight way along the south edge
+    assert min(_disk_distance(a, b, centre) for a, b in itertools.pairwise(free)) < 6.0
+    png = tmp_path / "fig5_1.png"
+    doc = _plan(capsys, *common, "--clearance-m", "1.5", "--no-fly", "20,2,6", "--png", str(png))
+    wp = np.array(doc["waypoints"])
+    assert min(_disk_distance(a, b, centre) for a, b in itertools.pairwise(wp)) >= 6.0
+    assert np.all(wp[[0, -1], 2] == 1.5)  # start and goal raised by the clearance
+    t = np.linspace(0.0, 1.0, 2001)[:, None]
+    points = np.concatenate([a + t * (b - a) for a, b in itertools.pairwise(wp)])
+    for blk in blocks:
+        gap = np.maximum.reduce([blk.xmin_m - points[:, 0], points[:, 0] - blk.xmax_m,
+                                 blk.ymin_m - points[:, 1], points[:, 1] - blk.ymax_m])  # fmt: skip
+        assert np.all((gap >= 1.5 - 1e-9) | (points[:, 2] >= blk.zmax_m + 1.5 - 1e-9))
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20_000
+    _bad(capsys, ["plan", *common, "--no-fly", "38,2,3"], "goal", "no-fly")
+    _bad(capsys, ["plan", *common, "--goal", "60,2"], "goal", "bounds")
+    _bad(capsys, ["plan", *common, "--clearance-m", "-1"], "--clearance-m")
+
+
+def test_simulate_threats_are_parsed_and_passed_on(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import mission_service.simulate as simulate
+
+    seen: list[Any] = []
+
+    def fake(cfg: Any, model: str, threats: tuple[Any, ...] = ()) -> Any:
+        seen.append(threats)
+        raise SystemExit(0)
+
+    monkeypatch.setattr(simulate, "run_offline", fake)
+    config = str(REPO / "configs" / "urban.toml")
+    with pytest.raises(SystemExit):
+        main(["simulate", "--config", config, "--threat", "12,30,10@4", "--threat", "1,2.5,3@0"])
+    assert seen == [
+        (
+            simulate.ScriptedThreat(12.0, 30.0, 10.0, 4.0),
+            simulate.ScriptedThreat(1.0, 2.5, 3.0, 0.0),
+        )
+    ]
+    for bad, needle in (("12,30@4", "expected 3..3"), ("12,30,10", "X,Y,R@T"),
+                        ("12,30,0@4", "radius"), ("12,30,5@-1", "time"), ("a,b,c@1", "numbers"),
+                        ("1,2,3@inf", "non-finite")):  # fmt: skip
+        _bad(capsys, ["simulate", "--config", config, "--threat", bad], "--threat", needle)
+
+
+def test_report_draws_the_chapter_4_figures_only_when_asked(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import mission_service.report as report
+
+    calls: list[tuple[str, Path]] = []
+    monkeypatch.setattr(report, "write_report", lambda log, out: calls.append(("log", out)) or [])
+    monkeypatch.setattr(
+        report, "write_guidance_figures", lambda out: calls.append(("4", out)) or []
+    )
+    log, out = str(tmp_path / "flight.csv"), tmp_path / "r"
+    for argv, expected in (
+        ([log], [("log", out)]),
+        ([log, "--skip-guidance"], [("log", out)]),  # accepted: the default
+        ([log, "--guidance"], [("log", out), ("4", out)]),
+        (["--guidance"], [("4", out)]),
+    ):
+        calls.clear()
+        assert main(["report", *argv, "--out", str(out)]) == 0
+        assert calls == expected, argv
+    _bad(capsys, ["report", "--out", str(out)], "report", "--guidance")
+
+
 def _bad(capsys: pytest.CaptureFixture[str], argv: list[str], *needles: str) -> None:
     assert main(argv) == 2
     captured = capsys.readouterr()

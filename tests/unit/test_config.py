@@ -20,7 +20,10 @@ from hypothesis import strategies as st
 from pydantic import BaseModel
 
 from mission_service.adapters.terrain_files import BUNDLED_TERRAIN, load_terrain
+from mission_service.adapters.world_files import load_world
 from mission_service.config import Config, config_from_mapping, load_config
+from mission_service.core.terrain import Surface
+from mission_service.mission_setup import load_mission
 from mission_service.errors import InputError
 
 REPO = Path(__file__).resolve().parents[2]
@@ -77,6 +80,7 @@ def test_unknown_key_names_the_field(data: dict[str, Any], field: str) -> None:
         ({"mission": {"start": "here"}}, "mission.start"),
         ({"mavlink": {"autopilot": "betaflight"}}, "mavlink.autopilot"),
         ({"vehicle": {"id": 7}}, "vehicle.id"),
+        ({"mission": {"planner": "astar"}}, "mission.planner"),
     ],
 )
 def test_wrong_type_names_the_field(data: dict[str, Any], field: str) -> None:
@@ -151,6 +155,25 @@ def test_default_toml_loads_and_names_the_bundled_terrain() -> None:
     assert (terrain.nx, terrain.ny) == (50, 50)
     assert cfg.mpc.gamma == 0.001 and cfg.mpc.horizon == 5
     assert cfg.zenoh.listen == ("tcp/127.0.0.1:7447",)
+
+
+def test_urban_toml_plans_on_the_visibility_graph_over_its_ground_and_buildings() -> None:
+    cfg = load_config(REPO / "configs" / "urban.toml", environ={})
+    assert cfg.mission.planner == "visibility" and cfg.mission.obstacles is not None
+    world = load_world(cfg.mission.obstacles)
+    setup = load_mission(cfg)
+    assert setup.route.planner == "visibility" and setup.route.bounds == world.bounds
+    # the director's and the plants' ground is the surface: the roofs over the buildings
+    assert isinstance(setup.terrain, Surface) and setup.terrain.blocks == world.blocks
+    b = world.blocks[0]
+    top = setup.terrain.height_at((b.xmin_m + b.xmax_m) / 2, (b.ymin_m + b.ymax_m) / 2)
+    assert float(top) == b.zmax_m
+    xmin, xmax, ymin, ymax = setup.terrain.extent_m
+    bounds = world.bounds
+    assert (xmin, xmax, ymin, ymax) == (bounds.xmin_m, bounds.xmax_m, bounds.ymin_m, bounds.ymax_m)
+    assert setup.terrain.max_height_m == setup.terrain.min_height_m == 0.0  # flat ground
+    plain = load_mission(load_config(REPO / "configs" / "default.toml", environ={}))
+    assert plain.route.planner == "grid" and not isinstance(plain.terrain, Surface)
 
 
 @pytest.mark.parametrize(

@@ -101,6 +101,24 @@ def test_full_report_from_helix_log(tmp_path: Path) -> None:
     _assert_pngs(written, out, ALWAYS + THREAT_FIGS)
 
 
+def test_a_summary_naming_buildings_adds_fig_5_2(tmp_path: Path) -> None:
+    log = _write_log(tmp_path, _helix_rows(n=80))
+    world = Path(__file__).resolve().parents[2] / "configs" / "urban_world.json"
+    summary = {**_summary(threats=False), "obstacles": str(world)}
+    (tmp_path / "summary.json").write_text(json.dumps(summary), encoding="utf-8")
+    assert len(load_report_inputs(log).blocks) == 10
+    written = write_report(log, tmp_path / "r", dpi=DPI)
+    _assert_pngs(written, tmp_path / "r", ["fig5_2_urban3d.png", *ALWAYS])
+    # a world file that is not there draws no buildings; a non-path is an input error
+    (tmp_path / "summary.json").write_text(
+        json.dumps({**summary, "obstacles": str(tmp_path / "gone.json")}), encoding="utf-8"
+    )
+    assert load_report_inputs(log).blocks == ()
+    (tmp_path / "summary.json").write_text(json.dumps({**summary, "obstacles": 3}))
+    with pytest.raises(InputError, match="obstacles"):
+        load_report_inputs(log)
+
+
 def test_inputs_carry_the_known_error_and_summary_values(tmp_path: Path) -> None:
     log = _write_log(tmp_path, _helix_rows())
     (tmp_path / "summary.json").write_text(json.dumps(_summary()), encoding="utf-8")
