@@ -23,8 +23,8 @@ from mission_service.adapters.terrain_files import BUNDLED_TERRAIN, load_terrain
 from mission_service.adapters.world_files import load_world
 from mission_service.config import Config, config_from_mapping, load_config
 from mission_service.core.terrain import Surface
-from mission_service.mission_setup import load_mission
 from mission_service.errors import InputError
+from mission_service.mission_setup import load_mission
 
 REPO = Path(__file__).resolve().parents[2]
 G = 9.80665
