@@ -134,9 +134,10 @@ def plot_visibility_graph(
 
     nodes = graph.nodes_m + np.array([0.0, 0.0, lift_m])
     segments = np.stack([nodes[graph.i], nodes[graph.j]], axis=1)
-    fig = plt.figure(figsize=(13, 6))
+    fig = plt.figure(figsize=(15, 6.5))
     ax3 = fig.add_subplot(1, 2, 1, projection="3d")
     ax2 = fig.add_subplot(1, 2, 2)
+    fig.subplots_adjust(wspace=0.25)
     draw_blocks_3d(ax3, blocks)
     draw_top_background(ax2, None, zones, blocks, margins)
     ax3.add_collection3d(Line3DCollection(segments, colors="0.55", lw=0.3, alpha=0.5))

@@ -18,14 +18,17 @@ With the visibility planner (thesis ch. 5) the route flies among cuboid building
   under it (or the ground): a node of its own
   (:meth:`~mission_service.core.visibility.VisibilityPlanner.graph`).
 
-With either planner, a replan whose initial velocity turns away from the new path by more than
-``TURN_DEG`` (a reversal: the vehicle must stop before it can follow the path) has its reference
-built on the path with a stop stub in front, ``[p0, p0 + v0 / |v0| d, path...]`` with
-``d = |v0| (|v0| / (2 a) + T1)`` (``a`` the reference's horizontal acceleration, ``T1 = 2 a /
-j_t`` the first box of its S-curve): the timing law then brakes along the vehicle's own heading,
-turns and comes back, where the replan blend alone (a quintic from the vehicle's state onto a
-curve that starts at rest) would take seconds and cut every corner of the new path, through
-buildings and zones.
+With either planner, a replan whose initial velocity turns away from the new path's heading by
+more than ``TURN_DEG`` (a sharp turn or a reversal) has its reference built on the path with a
+stop stub in front, ``[p0, p0 + v0 / |v0| d, path...]`` with ``d = |v0| (|v0| / (2 a) + T1)``
+(``a`` the reference's horizontal acceleration, ``T1 = 2 a / j_t`` the first box of its
+S-curve): the timing law then slows down along the vehicle's own heading and turns onto the
+path, where the replan blend alone (a quintic from the vehicle's state onto a curve that starts
+with the vehicle's speed along it, none in a reversal) takes seconds and cuts the corners of the
+new path, through buildings and zones and below the floor. Measured offline (``simulate``, ideal
+model): the 10 m threat of the urban arena, a reversal, 12.4 m of tracking error and 186 floor
+violations without the stub, 0.07 m and none with it; the 10 m threat of the bundled mission, a
+61 degree turn, 0.45 m (the reference below the floor during the blend) and 0.08 m.
 """
 
 from __future__ import annotations
@@ -51,8 +54,9 @@ from mission_service.types import Block, FloatArray, NoFlyZone, PlannedPath
 
 PlannerKind = Literal["grid", "visibility"]
 
-TURN_DEG = 60.0
-"""A replan's initial velocity this far from the new path's heading gets a stop stub."""
+TURN_DEG = 30.0
+"""A replan's initial velocity this far from the new path's heading gets a stop stub (45 and 30
+gave the same flights on six threat scenarios; 60 missed the bundled mission's 10 m threat)."""
 HEADING_REACH_M = 2.0
 """The new path's heading: from its start to the point this far along it (horizontally)."""
 STUB_MIN_SPEED_M_S = 0.1
@@ -100,7 +104,7 @@ def _heading(xy: FloatArray) -> FloatArray | None:
     return d / norm if norm > 1e-9 else None
 
 
-def with_stop_stub(
+def _with_stop_stub(
     path: PlannedPath,
     initial: tuple[FloatArray, FloatArray, FloatArray] | None,
     limits: ReferenceLimits,
@@ -240,7 +244,7 @@ class RoutePlanner:
         buildings."""
         lim = self.settings.limits if limits is None else limits
         return build_trajectory(
-            with_stop_stub(path, initial, lim),
+            _with_stop_stub(path, initial, lim),
             self._floor,
             self.settings.clearance_m,
             lim,

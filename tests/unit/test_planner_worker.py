@@ -7,6 +7,7 @@ import os
 import signal
 import time
 from collections.abc import Iterator
+from dataclasses import replace
 
 import networkx as nx
 import numpy as np
@@ -18,7 +19,7 @@ from mission_service.core.route import RoutePlanner, RouteSettings
 from mission_service.core.terrain import Terrain
 from mission_service.core.terrain_gen import fractal_terrain
 from mission_service.planner_worker import PlannerWorker, WorkerDiedError
-from mission_service.types import NoFlyZone
+from mission_service.types import Block, NoFlyZone
 
 ALPHA = 1.0
 SETTINGS = RouteSettings(alpha=ALPHA, clearance_m=2.0, limits=ReferenceLimits())
@@ -171,3 +172,29 @@ def test_a_hung_worker_is_replaced_and_its_request_dropped(worker: PlannerWorker
     assert not worker.busy and worker._proc.pid != pid
     worker.submit(_request(7))
     assert [r.request.version for r in _collect(worker, 7)] == [7]
+
+
+def test_the_worker_plans_among_buildings_when_the_settings_ask_for_the_visibility_graph(
+    terrain: Terrain,
+) -> None:
+    """The child rebuilds the route from the grid and the settings alone: with ``planner =
+    "visibility"`` it answers with the visibility path and a reference over the roofs."""
+    block = Block(8.0, 14.0, 0.0, 12.0, 0.0, 25.0)
+    settings = replace(SETTINGS, blocks=(block,), planner="visibility")
+    direct = RoutePlanner(terrain, settings).plan((2.0, 3.0), (20.0, 4.0), ())
+    w = PlannerWorker(terrain, settings)
+    try:
+        w.submit(_request(1, goal=(20.0, 4.0), no_fly=()))
+        (res,) = _collect(w, 1)
+    finally:
+        w.close()
+    assert res.error is None and res.path is not None and res.trajectory is not None
+    assert res.path.planner == "visibility"
+    np.testing.assert_allclose(res.path.waypoints_m, direct.waypoints_m)
+    # round the 25 m wall: the path keeps the standoff (the clearance, 2 m) off its end, the
+    # reference stays within its corridor of the path
+    t = np.arange(res.trajectory.t0_s, res.trajectory.t_end_s, 0.05)
+    p = res.trajectory.sample_many(t)[0]
+    beside = (p[:, 0] > 8.0 - 2.0) & (p[:, 0] < 14.0 + 2.0)
+    corridor = SETTINGS.limits.corridor_m
+    assert beside.any() and np.all(p[beside, 1] >= 12.0 + 2.0 - corridor)
