@@ -29,6 +29,12 @@ def pyplot() -> Any:
     return plt
 
 
+def _footprint(ax: Any, b: Block, **style: Any) -> None:
+    ax.add_patch(
+        pyplot().Rectangle((b.xmin_m, b.ymin_m), b.xmax_m - b.xmin_m, b.ymax_m - b.ymin_m, **style)
+    )
+
+
 def draw_top_background(
     ax: Any,
     terrain: Terrain | None,
@@ -51,27 +57,9 @@ def draw_top_background(
         )
         ax.plot(z.x_m, z.y_m, "m*", ms=10)
     for b in blocks:
-        ax.add_patch(
-            pyplot().Rectangle(
-                (b.xmin_m, b.ymin_m),
-                b.xmax_m - b.xmin_m,
-                b.ymax_m - b.ymin_m,
-                color="tab:green",
-                alpha=0.6,
-            )
-        )
+        _footprint(ax, b, color="tab:green", alpha=0.6)
     for b in margins:
-        ax.add_patch(
-            pyplot().Rectangle(
-                (b.xmin_m, b.ymin_m),
-                b.xmax_m - b.xmin_m,
-                b.ymax_m - b.ymin_m,
-                fill=False,
-                ls="--",
-                lw=0.6,
-                color="tab:green",
-            )
-        )
+        _footprint(ax, b, fill=False, ls="--", lw=0.6, color="tab:green")
     ax.set_aspect("equal")
     ax.set_xlabel("x east [m]")
     ax.set_ylabel("y north [m]")
@@ -196,7 +184,7 @@ def plot_plans_top(
         ax.plot(w[0, 0], w[0, 1], "r*", ms=14, label="start")
         ax.plot(w[-1, 0], w[-1, 1], "ro", ms=10, mfc="none", label="goal")
     ax.legend(loc="best", fontsize=8)
-    ax.set_title("smallest weighted path")
+    ax.set_title("Fig. 6.2: smallest weighted path per alpha")
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110, bbox_inches="tight")
     plt.close(fig)

@@ -164,3 +164,39 @@ def test_rigid_model_with_the_stub_physics_and_frame_conversion() -> None:
     assert max_err <= 0.4, max_err
     terrain = load_mission(cfg).terrain
     assert min(r.z - float(terrain.height_at(r.x, r.y)) for r in result.rows) > 0.0
+
+
+def test_the_thesis_threat_of_10_m_is_kept_after_the_replan_and_the_run_repeats_exactly() -> None:
+    """Figs. 6.6/6.7 offline (section 6.4): a 10 m threat at 60 % of the planned path, reported
+    9.9 s into the track (where the demo reports it); the flown track keeps 10 m from its
+    centre once the replan flies, and a second run gives the same rows."""
+    cfg = _config(speed_m_s=2.0)
+    threat = ScriptedThreat(25.5, 32.5, 10.0, 9.9)
+    first = run_offline(cfg, "ideal", threats=(threat,))
+    again = run_offline(cfg, "ideal", threats=(threat,))
+    flown = (
+        "t",
+        "phase",
+        "x",
+        "y",
+        "z",
+        "ref_x",
+        "ref_y",
+        "ref_z",
+        "jx",
+        "jy",
+        "jz",
+        "plan_version",
+    )
+
+    def state(result: OfflineResult) -> list[tuple[object, ...]]:
+        return [tuple(getattr(r, n) for n in flown) for r in result.rows]
+
+    assert state(first) == state(again)  # (solve_us, the wall-clock step time, differs)
+    rows = first.rows
+    assert first.summary["reached_goal"] is True and first.summary["constraint_violations"] == 0
+    k = next(i for i, r in enumerate(rows) if r.plan_version >= 2)
+    gap = min(math.hypot(r.x - threat.x_m, r.y - threat.y_m) for r in rows[k:])
+    assert threat.radius_m <= gap <= threat.radius_m + 2.0  # kept, and the detour is close
+    # (from the plan in force at each row)
+    assert first.summary["max_path_deviation_m"] <= 0.5
