@@ -90,6 +90,9 @@ class MissionConfig(_Section):
 
     terrain: Path | None = None
     obstacles: Path | None = None
+    planner: Literal["grid", "visibility"] = "grid"
+    """The route source: the terrain grid (thesis ch. 6) or the visibility graph among the
+    buildings of ``obstacles`` (ch. 5), flown over the surface of terrain and buildings."""
     origin: GeoPoint | None = None
     """Georeferences a terrain without a CRS (the centre of its south-west cell), or moves the
     world origin of one with a CRS."""

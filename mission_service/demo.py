@@ -32,7 +32,7 @@ from mission_service.service import MissionService, install_signal_handlers
 PLAIN_GRIDS = frozenset({".npy", ".npz", ".asc"})
 """Terrain files without a CRS of their own (georeferenced, if at all, by ``[mission] origin``)."""
 DEMO_THREAT_ID = "demo-threat"
-DEMO_THREAT_RADIUS_M = 6.0
+DEMO_THREAT_RADIUS_M = 10.0
 PUBLISH_AFTER_FRACTION = 0.3
 THREAT_AT_FRACTION = 0.6
 

@@ -862,7 +862,7 @@ class MissionService:
                 "events": mine,
                 "plans": [p for p in self.plans if p.get("mission_id") == mission_id],
                 "status": self._snapshot,
-                "terrain": str(self.cfg.mission.terrain or "bundled"),
+                **self.setup.world_files(),
             }
         )
 

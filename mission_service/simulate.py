@@ -294,7 +294,7 @@ def run_offline(
             for p in run.plans
         ],
         "events": [e.as_dict() for e in run.events],
-        "terrain": str(cfg.mission.terrain) if cfg.mission.terrain else "bundled",
+        **setup.world_files(),
     }
     if recorder is not None:
         summary = recorder.close(extra)
