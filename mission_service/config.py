@@ -9,6 +9,7 @@ Relative paths resolve against the folder of the config file.
 from __future__ import annotations
 
 import os
+import re
 import tomllib
 from collections.abc import Mapping
 from pathlib import Path
@@ -32,6 +33,12 @@ ENV_PREFIX = "MISSION_"
 
 MAX_CONFIG_BYTES = 1 << 20
 """A config file larger than this (1 MiB) is refused before it is parsed."""
+
+MAX_KEY_DEPTH = 8
+"""Dotted keys deeper than this are refused before parsing: no key of the schema is deeper than
+three (``mission.start.lat``), and ``tomllib``'s time grows with the square of a dotted key's
+depth (a 200 kB header of 100,000 parts takes 8 s; 1 MiB of them, minutes)."""
+_KEY_DOTS = re.compile(r"^[ \t]*(?:\[\[?([^\[\],=#\n]*)\]|([^\[\]{}=#\n\"']*)=)", re.MULTILINE)
 
 
 class _Section(BaseModel):
@@ -321,6 +328,18 @@ def config_from_mapping(
         raise InputError(_format_error(err, source)) from None
 
 
+def _check_key_depth(text: str, path: Path) -> None:
+    """InputError for a table header or key of more than :data:`MAX_KEY_DEPTH` dotted parts
+    (one linear scan of the lines that start with a header or a key)."""
+    for match in _KEY_DOTS.finditer(text):
+        key = match.group(1) if match.group(1) is not None else match.group(2)
+        if key.count(".") >= MAX_KEY_DEPTH:
+            line = text.count("\n", 0, match.start()) + 1
+            raise InputError(
+                f"{path}: line {line}: a key of more than {MAX_KEY_DEPTH} dotted parts"
+            )
+
+
 def load_config(path: Path, environ: Mapping[str, str] | None = None) -> Config:
     """Read, override from the environment (default ``os.environ``) and validate a TOML file.
 
@@ -328,6 +347,7 @@ def load_config(path: Path, environ: Mapping[str, str] | None = None) -> Config:
     integers of more digits than Python converts are "not valid TOML" (InputError).
     """
     text = read_text(path, "config", max_bytes=MAX_CONFIG_BYTES)
+    _check_key_depth(text, path)
     try:
         data = tomllib.loads(text)
     except (ValueError, RecursionError) as err:  # TOMLDecodeError is a ValueError

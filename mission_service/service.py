@@ -103,6 +103,7 @@ ORIGIN_WAIT_S = 2.0
 STATUSTEXT_SEVERITY = {
     "mission_accepted": mavlink2.MAV_SEVERITY_INFO,
     "mission_started": mavlink2.MAV_SEVERITY_INFO,
+    "returning": mavlink2.MAV_SEVERITY_INFO,
     "mission_completed": mavlink2.MAV_SEVERITY_INFO,
     "replanned": mavlink2.MAV_SEVERITY_INFO,
     "command_refused": mavlink2.MAV_SEVERITY_NOTICE,

@@ -1263,8 +1263,11 @@ class FlightDirector:
                 latency_ms=round(latency_ms, 2),
                 reason=sw.reason,
             )
-        else:
-            self._emit(out, "mission_started", t, reason=sw.reason)
+        else:  # one mission_started per mission; a resume or a return is a leg of it
+            kind = {"resume": "mission_resumed", "return": "returning"}.get(
+                sw.reason, "mission_started"
+            )
+            self._emit(out, kind, t, reason=sw.reason)
 
     def _no_path(self, t: float, o: _Outstanding, error: str, out: _Outputs) -> None:
         self._emit(out, "no_path", t, reason=error, threat=o.request.threat_id)

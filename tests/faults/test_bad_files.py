@@ -1,9 +1,13 @@
-"""Bad files and parameters through the real CLI (a subprocess): exit status 2 and one line on
-stderr naming the input, never a traceback; and the world loader fuzzed in-process (an input
-error or a world of finite blocks, never another exception)."""
+"""Bad files and parameters through the CLI: exit status 2 and one line on stderr naming the
+input, never a traceback (the table runs ``cli.main`` in-process, where a traceback is an
+exception that fails the test; one case runs the console script as a real process); and the
+world loader fuzzed in-process (an input error or a world of finite blocks, never another
+exception)."""
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import math
 import subprocess
@@ -18,6 +22,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from mission_service import cli
 from mission_service.adapters.world_files import MAX_BLOCKS, MAX_WORLD_BYTES, load_world
 from mission_service.errors import InputError
 
@@ -25,13 +30,28 @@ pytestmark = pytest.mark.timeout(120)
 
 
 def _cli(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "mission_service", *args],
+    """``mission-service ARGS`` in this process: its exit status, stdout and stderr."""
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            code = cli.main(list(args))
+        except SystemExit as exit_:  # argparse's own errors
+            code = int(exit_.code or 0)
+    return subprocess.CompletedProcess(args, code, out.getvalue(), err.getvalue())
+
+
+def test_the_console_script_says_one_line_and_exits_2(tmp_path: Path) -> None:
+    """The real process: no warning, log line or traceback beside the one line."""
+    path = tmp_path / "bad.toml"
+    path.write_text("[mpc]\nhorizon = 0\n")
+    proc = subprocess.run(
+        [sys.executable, "-m", "mission_service", "simulate", "--config", str(path)],
         capture_output=True,
         text=True,
         timeout=60,
         check=False,
     )
+    _one_line_exit_2(proc, "mpc.horizon", "bad.toml")
 
 
 def _one_line_exit_2(proc: subprocess.CompletedProcess[str], *names: str) -> str:

@@ -44,22 +44,22 @@ def _ok(done: subprocess.CompletedProcess[str], expect: str) -> None:
 
 
 def test_missions_commanded_over_zenoh_each_with_its_own_log(tmp_path: Path) -> None:
-    with flight(tmp_path, mission=SHORT, stay=True) as f:
+    with flight(tmp_path, mission={**SHORT, "speed_m_s": 3.0}, stay=True) as f:
         f.wait_until("the first mission", lambda: bool(f.events("mission_completed")), 90.0)
         refused = f.cli("command", "hold")
         assert refused.returncode == 3 and "no mission" in refused.stdout
         refused = f.cli("command", "fly", "--goal", "900,900")
         assert refused.returncode == 3 and "off the terrain" in refused.stdout
-        _ok(f.cli("command", "fly", "--goal", "30,12", "--mission-id", "second"), "mission second")
+        _ok(f.cli("command", "fly", "--goal", "27,12", "--mission-id", "second"), "mission second")
         f.wait_until(
             "tracking",
             lambda: (
                 _state(f) == "track"
-                and (f.service.last is not None and f.service.last.status.remaining_m < 12.0)
+                and (f.service.last is not None and f.service.last.status.remaining_m < 8.0)
             ),
             60.0,
         )
-        _ok(f.cli("command", "fly", "--goal", "30,30", "--mission-id", "third"), "mission third")
+        _ok(f.cli("command", "fly", "--goal", "27,24", "--mission-id", "third"), "mission third")
         f.wait_until(
             "the new goal",
             lambda: bool(

@@ -72,6 +72,9 @@ def test_hold_brakes_to_a_hover_and_resume_goes_on_to_the_goal() -> None:
     assert _reply(f, 7).accepted
     f.until_event("mission_completed", 120.0)
     _on_ground_at(f, (25.0, 25.0), 0.5)
+    # One mission: started once, its resume an event of its own.
+    assert [e.get("reason") for e in f.run.events_of("mission_started")] == ["takeoff"]
+    assert len(f.run.events_of("mission_resumed")) == 1
 
 
 def test_land_lands_where_the_vehicle_is() -> None:
@@ -93,6 +96,8 @@ def test_return_flies_back_to_the_take_off_point_and_lands_there() -> None:
     f.until(lambda: f.run.last is not None and f.run.last.status.state == "return", 2.0, "return")
     f.until_event("mission_completed", 150.0)
     _on_ground_at(f, (5.0, 5.0), 0.5)
+    assert len(f.run.events_of("returning")) == 1
+    assert len(f.run.events_of("mission_started")) == 1
 
 
 def test_refusals_say_why_and_change_nothing() -> None:

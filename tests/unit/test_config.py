@@ -275,10 +275,12 @@ def test_a_valid_zenoh_prefix_is_a_zenoh_key_expression(prefix: str) -> None:
     [
         ("a = " + "[" * 100_000 + "]" * 100_000, "not valid TOML"),
         ("a = " + "{b = " * 5000 + "1" + "}" * 5000, "not valid TOML"),
-        ("[mission." + ".".join(["a"] * 100_000) + "]", r"mission\.a: unknown key"),
+        ("[mission." + ".".join(["a"] * 100_000) + "]", "more than 8 dotted parts"),
+        ("[mission]\n" + ".".join(["a"] * 100_000) + " = 1", "line 2: .* 8 dotted parts"),
+        ("[mission.a.b]\nc = 1", r"mission\.a: unknown key"),
         ("[mpc]\nhorizon = 1" + "0" * 5000, "not valid TOML"),
     ],
-    ids=["nested-arrays", "nested-tables", "dotted-table", "huge-integer"],
+    ids=["nested-arrays", "nested-tables", "dotted-table", "dotted-key", "shallow", "huge-integer"],
 )
 def test_deeply_nested_or_huge_toml_is_an_input_error(
     tmp_path: Path, text: str, message: str

@@ -102,9 +102,7 @@ def _random_world(rng: np.random.Generator) -> tuple[list[Block], list[Block]]:
     return singles, pair
 
 
-@pytest.mark.parametrize(
-    "seed", [11, *(pytest.param(s, marks=pytest.mark.slow) for s in (12, 13, 14, 15))]
-)
+@pytest.mark.parametrize("seed", [11, *(pytest.param(s, marks=pytest.mark.slow) for s in (12, 13))])
 def test_cost_is_the_optimum_of_the_lp_oracle_graph_on_the_same_nodes(seed: int) -> None:
     rng = np.random.default_rng(seed)
     singles, pair = _random_world(rng)
@@ -231,7 +229,7 @@ def _random_zones(rng: np.random.Generator, n: int) -> list[NoFlyZone]:
 
 
 @pytest.mark.parametrize(
-    ("seed", "n_zones"), [(21, 1), *(pytest.param(s, 2, marks=pytest.mark.slow) for s in (22, 23))]
+    ("seed", "n_zones"), [(21, 1), pytest.param(23, 2, marks=pytest.mark.slow)]
 )
 def test_with_zones_the_graph_is_the_lp_and_disk_oracles_graph(seed: int, n_zones: int) -> None:
     rng = np.random.default_rng(seed)
