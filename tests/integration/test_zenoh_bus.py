@@ -30,6 +30,9 @@ from mission_service.adapters.zenoh_bus import (
     is_loopback_endpoint,
     publish_threat,
     remove_threat,
+    send_command,
+    signer,
+    to_json_bytes,
     zenoh_config,
 )
 from mission_service.config import ZenohConfig
@@ -578,3 +581,60 @@ def test_a_busy_listen_port_is_an_input_error(cfg: ZenohConfig, bus: ZenohBus) -
     with pytest.raises(InputError, match="cannot open session"):
         second.start()
     assert not second.started
+
+
+# --- signed commands -------------------------------------------------------------------------
+
+
+def test_commands_are_authenticated_before_the_service_sees_them(tmp_path: Path) -> None:
+    """With ``command_hmac_key_env`` the CLI's signed command reaches the service without its
+    signature fields; an unsigned one, one signed with another key, and a replay are refused
+    with their reason and never reach it."""
+    key_hex = "5e" * 32
+    env = {"CMD_KEY": key_hex, "OTHER_KEY": "a5" * 32}
+    port = free_port(socket.SOCK_STREAM)
+    cfg = ZenohConfig(
+        listen=(f"tcp/127.0.0.1:{port}",),
+        prefix=PREFIX,
+        command_hmac_key_env="CMD_KEY",
+        sender="ops-1",
+        seq_file=tmp_path / "seq",
+    )
+    seen: list[dict[str, Any]] = []
+    stop = threading.Event()
+    with ZenohBus(cfg, VEHICLE, lambda: STATUS, environ=env) as bus:
+
+        def serve() -> None:  # the service's loop, in miniature: answer what was queued
+            while not stop.is_set():
+                bus.wait_for_input(0.05)
+                for request in bus.drain_commands():
+                    seen.append(request.body)
+                    request.answer({"accepted": True, "mission_id": "m", "reason": "ok"})
+
+        server = threading.Thread(target=serve)
+        server.start()
+        try:
+            reply = send_command(cfg, VEHICLE, {"command": "hold"}, environ=env)
+            assert reply["accepted"] is True and seen == [{"command": "hold"}]
+            other = cfg.model_copy(update={"command_hmac_key_env": "OTHER_KEY"})
+            forged = send_command(other, VEHICLE, {"command": "land"}, environ=env)
+            unsigned = cfg.model_copy(update={"command_hmac_key_env": None})
+            bare = send_command(unsigned, VEHICLE, {"command": "land"}, environ=env)
+            sign = signer(cfg, bytes.fromhex(key_hex), env, seq_source=lambda: 9 * 10**15)
+            key_expr = f"{PREFIX}/vehicles/{VEHICLE}/command"
+            signed = to_json_bytes(sign({"command": "resume"}, "get", key_expr))
+            with zenoh.open(zenoh_config("peer", (), cfg.listen)) as session:
+                answers = [
+                    json.loads(r.ok.payload.to_bytes())
+                    for _ in range(2)
+                    for r in session.get(key_expr, payload=signed, timeout=5.0)
+                    if r.ok is not None
+                ]
+        finally:
+            stop.set()
+            server.join(5.0)
+    assert not forged["accepted"] and forged["reason"].startswith("hmac")
+    assert not bare["accepted"] and bare["reason"].startswith("hmac")
+    assert [a["accepted"] for a in answers] == [True, False]
+    assert answers[1]["reason"].startswith("replay")
+    assert seen == [{"command": "hold"}, {"command": "resume"}]
