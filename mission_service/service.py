@@ -196,9 +196,13 @@ class ControlLoop:
         home_world_m: np.ndarray,
         flavour: str,
         position_check: PositionCheck | None = None,
+        wake_supervisor: Callable[[], None] = lambda: None,
     ) -> None:
         self.director = director
         self.position_check = position_check
+        self.wake_supervisor = wake_supervisor
+        """Called after a tick that asks the supervisor for something at once (a plan, a reply
+        to a command, a vehicle request), so that it does not wait for its own next tick."""
         self.link = link
         self.clock = clock
         self.t_origin_s = t_origin_s
@@ -280,6 +284,8 @@ class ControlLoop:
                 set_attitude_target_rates(link.mav, link.time_boot_ms(), link.target_system, 1, sp)
             )
         self.outbox.put(Outgoing(result, step_us, self.clock.wall()))
+        if result.plan_requests or result.replies or result.vehicle_requests:
+            self.wake_supervisor()
 
 
 class Commander:
@@ -574,7 +580,14 @@ class MissionService:
         geo = self.setup.geo
         check = None if geo is None else PositionCheck(geo, self.setup.home_world_m)
         loop = ControlLoop(
-            director, link, self.clock, self.t_origin_s, self.setup.home_world_m, flavour, check
+            director,
+            link,
+            self.clock,
+            self.t_origin_s,
+            self.setup.home_world_m,
+            flavour,
+            check,
+            wake_supervisor=self.bus.wake,
         )
         self.loop = loop
         self._commander = Commander(link, flavour, loop.commands)

@@ -321,10 +321,6 @@ class ThreatInbox:
             self._pending[event.key] = event
         self._arrived.set()
 
-    def wait(self, timeout_s: float) -> bool:
-        """Block until an event is pending or ``timeout_s`` passes; True when one is."""
-        return self._arrived.wait(timeout_s)
-
     def count_drop(self) -> None:
         """Count an event lost before it could be pushed."""
         with self._lock:
@@ -336,7 +332,6 @@ class ThreatInbox:
             events = list(self._pending.values())
             self._pending.clear()
             self._held.clear()
-            self._arrived.clear()
         return events
 
     def stats(self) -> InboxStats:
@@ -657,9 +652,19 @@ class ZenohBus:
             return StatusStats(self._status_answered, self._status_refused)
 
     def wait_for_input(self, timeout_s: float) -> bool:
-        """Sleep until a threat event or a command arrives (True) or ``timeout_s`` passes (False):
-        a caller that polls with this reacts at once instead of at its next tick."""
-        return self._wake.wait(timeout_s)
+        """Sleep until a threat event or a command arrives, or :meth:`wake` is called (True), or
+        ``timeout_s`` passes (False): a caller that polls with this reacts at once instead of at
+        its next tick. The wake-up is consumed here, before the caller drains its inputs: every
+        input is queued before its wake-up, so one that comes during the drain is either drained
+        or wakes the next wait at once (none is left waiting for a timeout)."""
+        woke = self._wake.wait(timeout_s)
+        self._wake.clear()
+        return woke
+
+    def wake(self) -> None:
+        """End a :meth:`wait_for_input` now (another of the caller's inputs is ready; any
+        thread)."""
+        self._wake.set()
 
     def drain_threat_events(self) -> list[ThreatEvent]:
         """Every threat event received (and authenticated) since the last drain, newest per

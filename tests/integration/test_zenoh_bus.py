@@ -638,3 +638,20 @@ def test_commands_are_authenticated_before_the_service_sees_them(tmp_path: Path)
     assert [a["accepted"] for a in answers] == [True, False]
     assert answers[1]["reason"].startswith("replay")
     assert seen == [{"command": "hold"}, {"command": "resume"}]
+
+
+def test_a_wake_up_ends_one_wait_and_none_is_lost(bus: ZenohBus, peer: zenoh.Session) -> None:
+    """The supervisor's pattern: wait, then drain. A wake-up before the wait ends it at once
+    and is consumed; one that comes while draining ends the next wait; nothing else does."""
+    bus.wake()
+    assert bus.wait_for_input(5.0) is True
+    assert bus.wait_for_input(0.05) is False  # consumed
+    pub = _matched_publisher(peer, f"{PREFIX}/threats/w1")
+    pub.put(json.dumps({"id": "w1", "x": 1.0, "y": 1.0}))
+    assert bus.wait_for_input(5.0) is True
+    assert wait_for(lambda: bool(bus.drain_threat_events()))
+    waker = threading.Thread(target=bus.wake)  # e.g. the control loop, mid-drain
+    waker.start()
+    waker.join()
+    assert bus.wait_for_input(5.0) is True
+    assert bus.wait_for_input(0.05) is False
