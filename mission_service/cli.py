@@ -281,7 +281,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s", stream=sys.stdout
     )
     setup = load_mission(load_config(Path(args.config)))
-    service = MissionService(setup, Path(args.out), stay=args.stay, progress=print)
+    service = MissionService(setup, Path(args.out), stay=args.stay)
     install_signal_handlers(service)
     return service.run()
 
