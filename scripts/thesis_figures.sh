@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Every figure of the thesis, offline, into OUT (default out/thesis): Figs. 4.2-4.6, 5.1, 5.2,
-# 6.2-6.7. Deterministic; about a minute on one core. Run from the repository's root:
+# 6.2-6.7. Deterministic; about 30 s to a minute on one core. Run from the repository's root:
 #   scripts/thesis_figures.sh [OUT]
 set -euo pipefail
 OUT=${1:-out/thesis}

@@ -2,8 +2,9 @@
 
 Each control step the guidance law (:mod:`mission_service.core.guidance`, VTP or NLGL) rolls out
 the horizontal reference over the MPC horizon from the vehicle's state,
-``guidance_reference(law, path, p, v, V, dt, Np)``; the x-y MPC of eq. (3.1)-(3.6)
-(:class:`~mission_service.core.mpc.MpcTracker`) tracks it, and the ideal model of eq. (2.6)-(2.10),
+``guidance_reference(law, path, p, v, V, dt, Np)``; the x-y MPC (:class:`~mission_service.core.mpc.
+MpcTracker`, the constraints of eq. (3.2)-(3.6) and the default tracking cost, not eq. (3.1))
+tracks it, and the ideal model of eq. (2.6)-(2.10),
 ``x[k+1] = A x[k] + B j[k]`` per axis with ``A, B = model_matrices(control_period)``, integrates
 the first jerk exactly over one control period. z is held: its reference is the current height
 with zero velocity and acceleration, so the problem stays planar ("x and y decoupled axis",

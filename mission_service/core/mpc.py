@@ -48,12 +48,12 @@ Constraints (per step k of the horizon):
   sqrt((f_max^2 - (g + acc_z_max)^2) / 2))``. (The single-axis formula
   ``sqrt(f_max^2 - (g + a_z)^2)`` would break the limit at the x-y corner.) The acceleration
   state is not measured, so each acceleration row carries a slack ``s_a[k] >= 0`` with cost
-  ``acc_slack_weight (s + s^2)``: an estimated ``a0`` outside the box (possibly by more than
-  ``dt * jerk_max``, which would make the second step infeasible too) stays feasible, and the
-  exact (L1) penalty keeps the slacks at zero whenever the box can be met.
+  ``acc_slack_weight s + slack_quadratic_weight s^2 / 2``: an estimated ``a0`` outside the box
+  (possibly by more than ``dt * jerk_max``, which would make the second step infeasible too)
+  stays feasible, and the exact (L1) penalty keeps the slacks at zero whenever the box can be met.
 * terrain floor (3.7), z only: ``z[k] + s_f[k] >= floor_z[k]``, ``s_f >= 0``, cost
-  ``floor_slack_weight (s + s^2)``, so the QP is always feasible; the violation of the predicted
-  trajectory is reported as ``floor_slack_m``.
+  ``floor_slack_weight s + slack_quadratic_weight s^2 / 2``, so the QP is always feasible; the
+  violation of the predicted trajectory is reported as ``floor_slack_m``.
 
 Disturbance (offset-free tracking, see :mod:`mission_service.core.estimator`): the model's
 acceleration is the *physical* one, ``a = a_cmd + d``. ``MpcInput.acceleration_m_s2`` is the

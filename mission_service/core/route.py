@@ -2,7 +2,8 @@
 reference built on it, in one pure object.
 
 The offline simulation calls it directly; the daemon calls it in the planner worker process so
-that the search (scipy holds the GIL) never stalls the control loop.
+that the search and the reference build (which hold the GIL in their Python parts) never stall
+the control loop.
 
 With the visibility planner (thesis ch. 5) the route flies among cuboid buildings:
 

@@ -209,7 +209,7 @@ def test_tracking_cost_follows_circle_closely() -> None:
 
 
 def test_thesis_cost_loses_the_reference() -> None:
-    """Eq. (3.1) as printed, Np = 5: measured max error 2.3 m (dt 0.1) and 83 m (dt 0.05) in
+    """Eq. (3.1) as printed, Np = 5: measured max error 2.2 m (dt 0.1) and 68 m (dt 0.05) in
     30 s; the tracking form stays below 1 mm on the same loop."""
     coarse = _closed_loop(MpcParams(control_period_s=0.02, cost="thesis"), duration_s=30.0)
     fine = _closed_loop(MpcParams(control_period_s=0.02, dt_s=0.05, cost="thesis"), duration_s=30.0)
