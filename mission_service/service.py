@@ -131,6 +131,8 @@ SUPERVISOR_FAST_S = 0.002
 STATE_PERIOD_S = 0.1
 PLAN_PERIOD_S = 1.0
 STATUS_PERIOD_S = 0.2
+LOOP_STATS_PERIOD_S = 1.0
+"""The status's loop timing (percentiles of up to 20,000 ticks, ~5 ms) is redone this often."""
 COMMAND_REPLY_S = 0.95
 """An operator command is answered within this (INTERFACE.md: within 1 s)."""
 STARTUP_STATE_WAIT_S = 5.0
@@ -162,14 +164,20 @@ class LoopStats:
     def summary(self) -> dict[str, Any]:
         """Medians, p99s and counts (JSON)."""
 
-        def pct(values: deque[float], q: float) -> float:
-            return float(np.percentile(list(values), q)) if values else math.nan
+        def pct(values: deque[float]) -> tuple[float, float, float]:
+            """Median, p99 and max, one copy of the window."""
+            if not values:
+                return math.nan, math.nan, 0.0
+            a = np.fromiter(values, dtype=np.float64, count=len(values))
+            median, p99 = np.percentile(a, (50, 99))
+            return float(median), float(p99), float(a.max())
 
+        period, late, step = pct(self.periods_us), pct(self.late_us), pct(self.step_us)
         return {
             "ticks": self.ticks,
-            "period_us": {"median": pct(self.periods_us, 50), "p99": pct(self.periods_us, 99)},
-            "jitter_us": {"p99": pct(self.late_us, 99), "max": max(self.late_us, default=0.0)},
-            "step_us": {"median": pct(self.step_us, 50), "p99": pct(self.step_us, 99)},
+            "period_us": {"median": period[0], "p99": period[1]},
+            "jitter_us": {"p99": late[1], "max": late[2]},
+            "step_us": {"median": step[0], "p99": step[1]},
             "overruns": self.overruns,
             "errors": self.errors,
         }
@@ -363,6 +371,7 @@ class MissionService:
         self._replies: dict[int, CommandReply] = {}
         self._stop_requested = threading.Event()
         self._snapshot: dict[str, Any] = {"vehicle": setup.cfg.vehicle.id, "phase": "starting"}
+        self._loop_summary: tuple[float, dict[str, Any]] = (-math.inf, {})
         self._restarting = threading.Event()
         self._rejections = RejectionLog(log, "threat report")
         self._plan_outstanding = False
@@ -1000,12 +1009,21 @@ class MissionService:
             "status_queries": asdict(self.bus.status_stats()) if self.bus else {},
             "rejections": self._rejections.counts(),
             "mavlink": self.link.counters.__dict__ if self.link else {},
-            "loop": self.loop.stats.summary() if self.loop else {},
+            "loop": self._loop_stats(),
             "director": asdict(r.counters) if r is not None else {},
             "planner": {"restarts": self.worker.restarts if self.worker else 0},
             "replans": sum(1 for e in self.events if e["type"] == "replanned"),
         }
         self._snapshot = doc
+
+    def _loop_stats(self) -> dict[str, Any]:
+        """The loop's timing summary, recomputed at most every ``LOOP_STATS_PERIOD_S``."""
+        if self.loop is None:
+            return {}
+        now = self.clock.monotonic()
+        if now - self._loop_summary[0] >= LOOP_STATS_PERIOD_S:
+            self._loop_summary = (now, self.loop.stats.summary())
+        return self._loop_summary[1]
 
     def _publish_state(self) -> None:
         bus, r = self.bus, self.last

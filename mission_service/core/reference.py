@@ -144,6 +144,9 @@ SEARCH_START_M = 2.0
 """A replan's start is looked for this far along the new curve (beyond any backward extension)."""
 NEAR_SEGMENTS = 16
 """Segments measured exactly per point before the k-d tree bound settles the rest."""
+DIRECT_PAIRS = 4096
+"""Up to this many point-segment pairs every pair is measured (a tree would cost more to build:
+the flight log measures one point per tick)."""
 BLEND_MIN_S = 0.2
 BLEND_GROWTH = 1.15
 BLEND_TRIES = 40
@@ -795,16 +798,17 @@ class Trajectory:
 def polyline_distance_m(polyline: FloatArray, xy_m: FloatArray) -> FloatArray:
     """Distance of each point to the nearest segment ``a + u (b - a)``, ``u = clip(.., 0, 1)``.
 
-    Exact and vectorised: each point is measured against the ``NEAR_SEGMENTS`` segments with the
-    nearest midpoints (k-d tree); a segment further out is at least ``d_K - L_max / 2`` away, so
-    the points where that does not settle it are measured against every segment.
+    Exact and vectorised: up to ``DIRECT_PAIRS`` point-segment pairs, every pair; beyond, each
+    point is measured against the ``NEAR_SEGMENTS`` segments with the nearest midpoints (k-d
+    tree); a segment further out is at least ``d_K - L_max / 2`` away, so the points where that
+    does not settle it are measured against every segment.
     """
     pts = np.asarray(xy_m, dtype=np.float64)
     flat = pts.reshape(-1, 2)
     line = np.asarray(polyline, dtype=np.float64)
     a = line[:-1] if line.shape[0] > 1 else line
     b = line[1:] if line.shape[0] > 1 else line
-    if a.shape[0] <= NEAR_SEGMENTS:
+    if a.shape[0] <= NEAR_SEGMENTS or a.shape[0] * flat.shape[0] <= DIRECT_PAIRS:
         return np.asarray(_segment_distance(a, b, flat).min(axis=1).reshape(pts.shape[:-1]))
     mids = (a + b) / 2
     half_max = float(np.hypot(*(b - a).T).max()) / 2

@@ -101,6 +101,10 @@ def test_polyline_distance_matches_dense_sampling_of_the_segments() -> None:
     assert np.all(got <= brute + 1e-12)
     assert np.all(got >= brute - seg_max / 500)
     assert polyline_distance_m(line, pts[0]).shape == ()
+    # one point at a time (as the flight log asks, every pair measured) against the same oracle
+    one_by_one = np.array([polyline_distance_m(line, p) for p in pts])
+    assert np.all(one_by_one <= brute + 1e-12)
+    assert np.all(one_by_one >= brute - seg_max / 500)
 
 
 def test_finite_differences_match_velocity_acceleration_jerk(
