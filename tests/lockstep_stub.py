@@ -292,11 +292,20 @@ class LockstepFlight:
         return math.hypot(p[0] - sx, p[1] - sy) / math.hypot(gx - sx, gy - sy)
 
     def threat(
-        self, threat_id: str, x: float, y: float, radius_m: float, ttl_s: float | None = None
+        self,
+        threat_id: str,
+        x: float,
+        y: float,
+        radius_m: float,
+        ttl_s: float | None = None,
+        velocity_m_s: tuple[float, float] = (0.0, 0.0),
     ) -> None:
-        """Report a threat now (through the desk, as the daemon does)."""
+        """Report a threat now (through the desk, as the daemon does); with a velocity it is at
+        ``(x, y)`` now and moves on at it."""
         expires = None if ttl_s is None else self.run.t_s + ttl_s
-        self.run.report(Threat(threat_id, x, y, radius_m, expires, self.run.t_s))
+        vx, vy = velocity_m_s
+        t0 = self.run.t_s if velocity_m_s != (0.0, 0.0) else None
+        self.run.report(Threat(threat_id, x, y, radius_m, expires, self.run.t_s, vx, vy, t0))
 
 
 def lockstep_flight(

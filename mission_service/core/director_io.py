@@ -15,6 +15,7 @@ from mission_service.core.airspace import ZoneChange
 from mission_service.core.controller import ControlCommand
 from mission_service.core.link_health import StateQuality
 from mission_service.core.planning import PlanRequest, PlanResult
+from mission_service.core.spacetime import MovingDisk
 from mission_service.core.vehicle import VehicleRequest, VehicleRequestDone
 from mission_service.types import AttitudeRateSetpoint, FloatArray
 
@@ -83,6 +84,14 @@ class ZonesChanged:
 
 
 @dataclass(frozen=True)
+class TrafficChanged:
+    """The peers this vehicle gives way to, as tracks in space and time (their disks of
+    ``[fleet] separation_m`` plus margins; :mod:`mission_service.core.fleet`)."""
+
+    tracks: tuple[MovingDisk, ...]
+
+
+@dataclass(frozen=True)
 class PlanAnswer:
     """The planner's answer to one of the director's requests."""
 
@@ -110,6 +119,7 @@ Command = (
     | Stop
     | TakeOver
     | ZonesChanged
+    | TrafficChanged
     | PlanAnswer
     | PlannerFailed
     | PlannerReady
@@ -246,3 +256,6 @@ class TickResult:
     restart_planner: bool = False
     finished: bool = False
     fallback: bool = False
+    reference_changed: bool = False
+    """What will be flown changed this tick (a switch scheduled or made, a timing change, a
+    brake): the trajectory is published again now."""

@@ -33,6 +33,14 @@ state at the switch, and only when the change concerns the path ahead
 only disturbed by a zone that covers the vehicle, which it then leaves by a planned path to hold
 outside (event ``evaded``). The reference ahead is checked against the zones every tick: one that
 enters a zone within ``brake_lookahead_s`` is replaced by a brake (blocked until a plan arrives).
+
+Moving threats (``ZoneChange.moving``) and the peers this vehicle gives way to
+(:class:`TrafficChanged`) are tracks in space and time (:mod:`mission_service.core.deconflict`):
+whenever the reference changes, a track changes, and every ``TRACK_CHECK_S`` otherwise, the
+reference is checked against them; a conflict is answered by a timing change along the path
+(``deconflict`` event, ``answer`` = ``wait``, ``slow`` or ``hurry``), else a replan around the
+region the tracks sweep (``answer="replan"``), else a hold (``answer="hold"``); a hover that a
+track would reach is left by a planned path (``answer="evade"``).
 """
 
 from __future__ import annotations
@@ -48,6 +56,15 @@ import numpy as np
 
 from mission_service.core.airspace import ZoneChange, covering, touches_path
 from mission_service.core.controller import ControlCommand, FlightController
+from mission_service.core.deconflict import (
+    HORIZON_S,
+    TIMING_FIRST_S,
+    DeconflictLimits,
+    best_timing,
+    check,
+    hold_conflict,
+    sweep,
+)
 from mission_service.core.director_io import (
     Command,
     CommandReply,
@@ -67,10 +84,12 @@ from mission_service.core.director_io import (
     TakeOver,
     TickRecord,
     TickResult,
+    TrafficChanged,
     ZonesChanged,
     event,
 )
 from mission_service.core.flatness import FlatnessParams, attitude_rate_setpoint
+from mission_service.core.fleet import trajectory_times
 from mission_service.core.link_health import (
     Plausibility,
     StateQuality,
@@ -89,9 +108,10 @@ from mission_service.core.maneuvers import (
 )
 from mission_service.core.mission import MissionInputs, MissionState, Phase, advance, set_blocked
 from mission_service.core.planning import PlanRequest, PlanResult
-from mission_service.core.profiles import ReferenceSource, blend_onto
+from mission_service.core.profiles import ReferenceSource, blend_onto, sample_many
 from mission_service.core.reference import ReferenceLimits
 from mission_service.core.rotations import yaw_of_quat
+from mission_service.core.spacetime import MovingDisk
 from mission_service.core.terrain import Terrain
 from mission_service.core.vehicle import (
     AutopilotStatus,
@@ -126,6 +146,14 @@ ESCAPE_MARGIN_M = 1.0
 """An escape aims this far outside the zone that covers the vehicle (then snaps to a free node)."""
 LEAD_WINDOW = 8
 """How many recent plan + build times the lead's median is taken over."""
+TRACK_CHECK_S = 1.0
+"""With tracks about, the reference is checked against them at least this often."""
+TRACK_RETRY_S = 2.0
+"""Held for a track, a plan toward the goal is asked for again this often."""
+TRACK_REPLANS = 2
+"""Replans tried for one conflict before the vehicle holds."""
+HOLD_WATCH_S = 6.0
+"""A hover is left when a track's disk would reach it within this."""
 JOIN_TOLERANCE = 1e-6
 """A plan whose start differs more than this (m, m/s, m/s^2) from the state flown at its switch is
 blended in, so that the reference never jumps."""
@@ -306,6 +334,16 @@ class FlightDirector:
         self._plan_xy = np.zeros((0, 2))
         self._plan_cum_m = np.zeros(0)
         self._zones: tuple[NoFlyZone, ...] = ()
+        self._movers: tuple[MovingDisk, ...] = ()
+        """Moving threats (their disks grown by the margin)."""
+        self._traffic: tuple[MovingDisk, ...] = ()
+        """The peers this vehicle gives way to (:class:`TrafficChanged`)."""
+        self._deconflict = DeconflictLimits.for_vehicle(params.limits)
+        self._checked: tuple[object, object] | None = None
+        """The (reference, switch) last checked against the tracks."""
+        self._next_check_s = -math.inf
+        self._track_replans = 0
+        self._track_retry_s = -math.inf
         self._escaping = False
         self._airborne = False
         """Engaging a vehicle already in the air (:class:`TakeOver`): hold it, no take-off."""
@@ -373,6 +411,7 @@ class FlightDirector:
         """One control period at ``tick.t_s``: apply ``commands``, supervise, control."""
         out = _Outputs()
         t = tick.t_s
+        flown = (self._reference, self._switch)
         quality, p, v = self._observe(tick, out)
         self._supervise(t, tick.autopilot, quality, out)
         for command in commands:
@@ -393,7 +432,27 @@ class FlightDirector:
             restart_planner=out.restart_planner,
             finished=self._stage is Stage.STOPPED,
             fallback=fallback,
+            reference_changed=flown != (self._reference, self._switch),
         )
+
+    def trajectory_ahead(self, t_s: float) -> FloatArray | None:
+        """What will be flown from ``t_s`` (a scheduled switch included) at the publication's
+        times (:func:`~mission_service.core.fleet.trajectory_times`), ``(N, 3)``; off a flight,
+        the vehicle's position held; None before any telemetry."""
+        ref, sw = self._reference, self._switch
+        if self._stage not in (Stage.FLYING, Stage.STOPPING) or ref is None:
+            if self._good is None:
+                return None
+            ts = trajectory_times(t_s, t_s)
+            return np.repeat(self._good[0][None, :], ts.size, axis=0)
+        end = ref.t_end_s if sw is None else max(ref.t_end_s, sw.reference.t_end_s)
+        ts = trajectory_times(t_s, end)
+        points = sample_many(ref, ts)[0]
+        if sw is not None:
+            later = ts >= sw.t_switch_s
+            if later.any():
+                points[later] = sample_many(sw.reference, ts[later])[0]
+        return points
 
     # -- bookkeeping ----------------------------------------------------------------------------
     def _count(self, **increments: int) -> None:
@@ -548,6 +607,9 @@ class FlightDirector:
                 self._on_takeover(command.mission_id, t, out)
             case ZonesChanged():
                 self._on_zones(command.change, t, out)
+            case TrafficChanged():
+                self._traffic = command.tracks
+                self._checked = None
             case PlanAnswer():
                 self._on_answer(command.result, t, out)
             case PlannerFailed():
@@ -1076,7 +1138,7 @@ class FlightDirector:
             threat_id=threat_id,
             start_xy=start,
             goal_xy=goal_xy if goal_xy is not None else mission.goal_xy,
-            no_fly=self._zones,
+            no_fly=self._zones + (self._swept(t) if reason in ("deconflict", "evade") else ()),
             t_switch_s=t_switch,
             initial=initial,
             received_s=received_s,
@@ -1270,6 +1332,11 @@ class FlightDirector:
         self._emit(out, "no_path", t, reason=error, threat=o.request.threat_id)
         if self._stage is not Stage.FLYING:
             return
+        if o.request.reason == "deconflict" and not self._phase.blocked:
+            # no way around what the tracks sweep: a longer timing change, else a hold
+            self._track_replans = TRACK_REPLANS
+            self._checked = None
+            return
         if self._phase.phase is Phase.TRACK:
             self._brake(t, out, reason="no_path")
         if (
@@ -1307,6 +1374,9 @@ class FlightDirector:
     # -- zones ----------------------------------------------------------------------------------
     def _on_zones(self, change: ZoneChange, t: float, out: _Outputs) -> None:
         self._zones = change.zones
+        if change.moving != self._movers:
+            self._movers = change.moving
+            self._checked = None
         if self._outstanding is not None and self._stage in (Stage.IDLE, Stage.FLYING):
             self._reissue(t, out)  # it was planned against the zones before
         if self._stage is not Stage.FLYING or self._mission is None:
@@ -1344,6 +1414,96 @@ class FlightDirector:
             out, t, "threat", change.threat_id, change.received_s, self._mission
         )
         self._check_ahead(t, out, whole=True)
+
+    # -- tracks (moving threats, peers) -------------------------------------------------------
+    def _swept(self, t: float) -> tuple[NoFlyZone, ...]:
+        """What the tracks sweep from now over the time the rest of the flight may take."""
+        tracks = (*self._movers, *self._traffic)
+        if not tracks or self._reference is None:
+            return ()
+        remaining = max(self._reference.t_end_s - t, 0.0)
+        t_to = t + min(HORIZON_S, 1.5 * remaining + 10.0)
+        return sweep(tracks, t, t_to, self.terrain.extent_m, self._deconflict.margin_m)
+
+    def _watch_tracks(self, t: float, out: _Outputs) -> None:
+        """Check what is flown against the tracks when it or they changed, or every
+        ``TRACK_CHECK_S``; answer a conflict (module docstring)."""
+        tracks = (*self._movers, *self._traffic)
+        if not tracks or self._reference is None or self._mission is None:
+            return
+        state = (self._reference, self._switch)
+        if self._checked == state and t < self._next_check_s:
+            return
+        self._next_check_s = t + TRACK_CHECK_S
+        phase = self._phase.phase
+        if phase is Phase.TRACK and not self._phase.blocked:
+            if self._switch is None:
+                self._answer_conflict(t, out, tracks)
+        elif phase in (Phase.TRACK, Phase.HOLD, Phase.PAUSE, Phase.LAND):
+            self._watch_hover(t, out, tracks)
+        self._checked = (self._reference, self._switch)
+
+    def _answer_conflict(self, t: float, out: _Outputs, tracks: Sequence[MovingDisk]) -> None:
+        assert self._reference is not None
+        conflict = check(self._reference, t, tracks, self._deconflict)
+        if conflict is None:
+            self._track_replans = 0
+            return
+        replans_left = self._track_replans < TRACK_REPLANS
+        timing = best_timing(
+            self._reference,
+            t,
+            tracks,
+            self._deconflict,
+            conflict,
+            max_delay_s=TIMING_FIRST_S if replans_left else math.inf,
+        )
+        if timing is not None:
+            self._reference = timing.reference
+            self._emit(out, "deconflict", t, **timing.fields())
+            return
+        fields: dict[str, Any] = {
+            "track": conflict.track_id,
+            "conflict_in_s": round(conflict.t_s - t, 3),
+        }
+        soon = conflict.t_s - t <= self.params.brake_lookahead_s + self._lead_s
+        if replans_left and self._outstanding is None:
+            self._track_replans += 1
+            self._emit(out, "deconflict", t, answer="replan", **fields)
+            self._replan_current(t, out, "deconflict", conflict.track_id)
+            if not soon:
+                return
+        elif self._outstanding is not None and not soon:
+            return  # a plan is on its way
+        self._emit(out, "deconflict", t, answer="hold", **fields)
+        self._brake(t, out, reason="deconflict", track=conflict.track_id)
+        self._track_retry_s = t + TRACK_RETRY_S
+
+    def _watch_hover(self, t: float, out: _Outputs, tracks: Sequence[MovingDisk]) -> None:
+        """A hover (held, at the goal, landing) that a track would reach is left by a planned
+        path; held for a track, the goal is asked for again every ``TRACK_RETRY_S``."""
+        assert self._reference is not None and self._mission is not None
+        here = self._reference.sample(t)[0][:2]
+        conflict = hold_conflict(here, t, HOLD_WATCH_S, tracks, self._deconflict)
+        if conflict is not None:
+            if not self._escaping and self._outstanding is None:
+                self._emit(
+                    out,
+                    "deconflict",
+                    t,
+                    answer="evade",
+                    track=conflict.track_id,
+                    conflict_in_s=round(conflict.t_s - t, 3),
+                )
+                self._escape(t, out, goal=(float(here[0]), float(here[1])))
+            return
+        held = self._phase.phase is Phase.TRACK or (
+            self._phase.phase is Phase.PAUSE and self._pause_reason == "evaded"
+        )
+        if held and self._outstanding is None and t >= self._track_retry_s:
+            self._track_retry_s = t + TRACK_RETRY_S
+            self._track_replans = 0
+            self._request(out, t, Purpose.FLIGHT, "deconflict", None, t, self._mission)
 
     def _corridor_m(self) -> float:
         lim = self.params.limits
@@ -1442,19 +1602,27 @@ class FlightDirector:
         if reason == "evaded":
             self._emit(out, "evaded", t)
 
-    def _escape(self, t: float, out: _Outputs, change: ZoneChange | None = None) -> None:
-        """Leave the zone that covers the vehicle by a planned path, then hold outside."""
+    def _escape(
+        self,
+        t: float,
+        out: _Outputs,
+        change: ZoneChange | None = None,
+        goal: tuple[float, float] | None = None,
+    ) -> None:
+        """Leave the zone that covers the vehicle by a planned path, then hold outside (toward
+        ``goal`` when given: snapped to the nearest node outside every zone)."""
         assert self._good is not None and self._mission is not None
         here = self._good[0]
-        zone = covering(self._zones, here)
-        if zone is None:
-            return
-        d = np.array([here[0] - zone.x_m, here[1] - zone.y_m])
-        n = float(np.hypot(*d))
-        direction = d / n if n > 1e-9 else np.array([1.0, 0.0])
-        exit_xy = np.array([zone.x_m, zone.y_m]) + direction * (zone.radius_m + ESCAPE_MARGIN_M)
-        xmin, xmax, ymin, ymax = self.terrain.extent_m
-        goal = (float(np.clip(exit_xy[0], xmin, xmax)), float(np.clip(exit_xy[1], ymin, ymax)))
+        if goal is None:
+            zone = covering(self._zones, here)
+            if zone is None:
+                return
+            d = np.array([here[0] - zone.x_m, here[1] - zone.y_m])
+            n = float(np.hypot(*d))
+            direction = d / n if n > 1e-9 else np.array([1.0, 0.0])
+            exit_xy = np.array([zone.x_m, zone.y_m]) + direction * (zone.radius_m + ESCAPE_MARGIN_M)
+            xmin, xmax, ymin, ymax = self.terrain.extent_m
+            goal = (float(np.clip(exit_xy[0], xmin, xmax)), float(np.clip(exit_xy[1], ymin, ymax)))
         if self._phase.phase in (Phase.HOLD, Phase.LAND, Phase.PAUSE) and self._reference:
             # stop where it is (no floor in a landing) and wait, blocked, for the escape path
             maneuver = self._maneuver
@@ -1565,6 +1733,7 @@ class FlightDirector:
         if self._stage is Stage.FLYING:
             self._maybe_switch(t, out)
             self._check_ahead(t, out)
+            self._watch_tracks(t, out)
         if quality is StateQuality.STALE:
             self._count(fallbacks=1)
             return self._braking_setpoint(v), None, True

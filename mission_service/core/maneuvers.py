@@ -22,6 +22,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from mission_service.core.profiles import (
     NO_FLOOR_M,
@@ -29,6 +30,7 @@ from mission_service.core.profiles import (
     blend_onto,
     braking_point,
     quintic_to_rest,
+    sample_many,
 )
 from mission_service.core.reference import ReferenceLimits
 from mission_service.core.terrain import Terrain
@@ -78,6 +80,10 @@ class Shifted:
     def sample(self, t_s: float) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
         """``(p, v, a, j)`` of the source at ``t_s - offset_s``."""
         return self.source.sample(t_s - self.offset_s)
+
+    def sample_many(self, ts: ArrayLike) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        """``(p, v, a, j)``, each ``(n, 3)``, of the source at ``ts - offset_s``."""
+        return sample_many(self.source, np.asarray(ts, dtype=np.float64) - self.offset_s)
 
     def window(
         self, t0_s: float, dt_s: float, horizon: int, tracking_bound_m: float

@@ -45,6 +45,21 @@ class ReferenceSource(Protocol):
     def path_deviation_m(self, xy_m: FloatArray) -> FloatArray: ...
 
 
+def sample_many(
+    reference: ReferenceSource, ts: ArrayLike
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """``(p, v, a, j)``, each ``(n, 3)``, of any reference at the times ``ts``: its own
+    vectorised ``sample_many`` where it has one, else one ``sample`` per time."""
+    t = np.atleast_1d(np.asarray(ts, dtype=np.float64))
+    many = getattr(reference, "sample_many", None)
+    if many is not None:
+        p, v, a, j = many(t)
+        return p, v, a, j
+    rows = [reference.sample(float(x)) for x in t]
+    p, v, a, j = (np.array([r[i] for r in rows], dtype=np.float64).reshape(-1, 3) for i in range(4))
+    return p, v, a, j
+
+
 def _quintic(
     p0: FloatArray, v0: FloatArray, a0: FloatArray, p1: FloatArray, T: float
 ) -> FloatArray:
@@ -216,6 +231,13 @@ class BlendedReference:
         base = self.base.sample(t_s)
         corr = self._correction(np.array([t_s]))
         p, v, a, j = (b + c[0] for b, c in zip(base, corr, strict=True))
+        return p, v, a, j
+
+    def sample_many(self, ts: ArrayLike) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        """``(p, v, a, j)``, each ``(n, 3)``, of base + correction at the times ``ts``."""
+        base = sample_many(self.base, ts)
+        corr = self._correction(ts)
+        p, v, a, j = (b + c for b, c in zip(base, corr, strict=True))
         return p, v, a, j
 
     def window(

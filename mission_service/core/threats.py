@@ -4,7 +4,12 @@ Section 6.3: when a threat is detected, the area around it becomes a no-fly zone
 infinity) and the path is re-planned from the current point. A report (INTERFACE.md "Zenoh") is
 the JSON object ``{"id", "x", "y", "radius_m" = 10, "stamp"?, "ttl_s"?}`` (plus the signature
 fields ``"sender"``, ``"seq"``, ``"hmac"`` when signed) put on ``{prefix}/threats/{threat_id}``;
-the disk ``(x, y, radius_m)`` is the zone.
+the disk ``(x, y, radius_m)`` is the zone. A report may carry a velocity (INTERFACE.md "Shared
+airspace"): ``vx_m_s``, ``vy_m_s`` (world frame) with ``x``/``y``, or ``v_north_m_s``,
+``v_east_m_s`` with ``lat``/``lon`` (turned into world components by the geo frame at the centre);
+the disk then moves at that constant velocity from ``stamp`` (from receipt without one):
+``c(t) = (x, y) + v (t - t0)``, ``t0 = received_s + (stamp - received_unix_s)`` on the caller's
+clock. A static report is the zero velocity.
 
 Validity of a report (the first failing rule names the rejection ``reason``):
 
@@ -19,7 +24,9 @@ Validity of a report (the first failing rule names the rejection ``reason``):
 * ``bad_key``: the key's threat id is not 1 to 64 of letters, digits, ``-``, ``_``, ``.``;
   ``id_mismatch``: the report's ``id`` differs from it.
 * ``non_finite``: a number is NaN or infinite (``1e999`` decodes to infinity).
-* ``radius``: not ``0 < radius_m <= max_radius_m``; ``ttl``: ``ttl_s <= 0``.
+* ``radius``: not ``0 < radius_m <= max_radius_m``; ``ttl``: ``ttl_s <= 0``; ``speed``: the
+  velocity exceeds :data:`MAX_THREAT_SPEED_M_S`; ``schema`` also for half a velocity pair, or a
+  pair in the other frame than the centre.
 * ``expired``: ``stamp + ttl_s <= received_unix_s`` (already over when it arrived).
 * ``off_terrain``: the closed disk does not touch the terrain rectangle
   ``(xmin, xmax, ymin, ymax)``: ``hypot(x - clamp(x, xmin, xmax), y - clamp(y, ymin, ymax)) >
@@ -88,6 +95,10 @@ MAX_ACTIVE_THREATS = 256
 DEFAULT_MAX_RADIUS_M = 100.0
 """Default ``[zenoh] max_radius_m``."""
 
+MAX_THREAT_SPEED_M_S = 100.0
+"""The fastest disk a report may describe (a faster one is a typo, or not a threat to plan
+around)."""
+
 THREAT_ID_RE = re.compile(r"[A-Za-z0-9_.\-]{1,64}")
 """A threat id (the key's last chunk), matched with ``fullmatch``."""
 
@@ -108,6 +119,10 @@ class ThreatReport(BaseModel):
     radius_m: float = 10.0
     stamp: float | None = None
     ttl_s: float | None = None
+    vx_m_s: float | None = None
+    vy_m_s: float | None = None
+    v_north_m_s: float | None = None
+    v_east_m_s: float | None = None
     sender: str | None = Field(default=None, pattern=r"^[A-Za-z0-9_.@\-]{1,64}$")
     seq: int | None = Field(default=None, ge=1, le=MAX_SEQ)
     hmac: str | None = Field(default=None, pattern=r"^[0-9a-fA-F]{64}$")
@@ -120,10 +135,18 @@ class Georeferencer(Protocol):
         """A world disk holding the geodesic disk of ``radius_m`` around ``(lat, lon)``."""
         ...
 
+    def world_from_north_east(
+        self, x_m: float, y_m: float, north: float, east: float
+    ) -> tuple[float, float]:
+        """A north/east vector at world ``(x, y)`` in world components."""
+        ...
+
 
 @dataclass(frozen=True)
 class Threat:
-    """An accepted no-fly disk; ``expires_s`` and ``received_s`` are on the caller's clock."""
+    """An accepted no-fly disk; ``expires_s``, ``received_s`` and ``t0_s`` are on the caller's
+    clock. A moving one is at ``(x_m, y_m)`` at ``t0_s`` (None: at receipt) and moves at
+    ``(vx_m_s, vy_m_s)``."""
 
     id: str
     x_m: float
@@ -131,10 +154,25 @@ class Threat:
     radius_m: float
     expires_s: float | None
     received_s: float
+    vx_m_s: float = 0.0
+    vy_m_s: float = 0.0
+    t0_s: float | None = None
+
+    @property
+    def moving(self) -> bool:
+        """True when it has a velocity."""
+        return (self.vx_m_s, self.vy_m_s) != (0.0, 0.0)
 
     def same_zone(self, other: Threat) -> bool:
         """True when both describe the same disk (the planner's view: no replan needed)."""
-        return (self.x_m, self.y_m, self.radius_m) == (other.x_m, other.y_m, other.radius_m)
+        return self._motion() == other._motion()
+
+    def _motion(self) -> tuple[float, ...]:
+        if not self.moving:
+            return (self.x_m, self.y_m, self.radius_m)
+        t0 = self.received_s if self.t0_s is None else self.t0_s
+        return (self.x_m - self.vx_m_s * t0, self.y_m - self.vy_m_s * t0, self.radius_m,
+                self.vx_m_s, self.vy_m_s)  # fmt: skip
 
 
 def check_report(report: ThreatReport, key_threat_id: str, max_radius_m: float) -> Rejection | None:
@@ -151,6 +189,10 @@ def check_report(report: ThreatReport, key_threat_id: str, max_radius_m: float) 
         report.radius_m,
         report.stamp,
         report.ttl_s,
+        report.vx_m_s,
+        report.vy_m_s,
+        report.v_north_m_s,
+        report.v_east_m_s,
     )
     if not all(math.isfinite(v) for v in numbers if v is not None):
         return Rejection("non_finite", "a number is NaN or infinite")
@@ -158,6 +200,22 @@ def check_report(report: ThreatReport, key_threat_id: str, max_radius_m: float) 
     wgs84 = (report.lat is not None, report.lon is not None)
     if not ((all(world) and not any(wgs84)) or (all(wgs84) and not any(world))):
         return Rejection("schema", "give the centre as x and y, or as lat and lon")
+    world_v = (report.vx_m_s is not None, report.vy_m_s is not None)
+    wgs84_v = (report.v_north_m_s is not None, report.v_east_m_s is not None)
+    if (
+        any(world_v) + any(wgs84_v) > 1
+        or any(world_v) != all(world_v)
+        or any(wgs84_v) != all(wgs84_v)
+    ):
+        return Rejection("schema", "give the velocity as vx_m_s and vy_m_s, or as v_north/v_east")
+    if (any(world_v) and not all(world)) or (any(wgs84_v) and not all(wgs84)):
+        return Rejection("schema", "vx_m_s/vy_m_s go with x/y, v_north/v_east_m_s with lat/lon")
+    pair = (
+        (report.vx_m_s, report.vy_m_s) if any(world_v) else (report.v_north_m_s, report.v_east_m_s)
+    )
+    speed = math.hypot(pair[0] or 0.0, pair[1] or 0.0)
+    if speed > MAX_THREAT_SPEED_M_S:
+        return Rejection("speed", f"speed {speed:g} m/s above {MAX_THREAT_SPEED_M_S:g}")
     if not 0.0 < report.radius_m <= max_radius_m:
         return Rejection("radius", f"radius_m={report.radius_m} not in (0, {max_radius_m}]")
     if report.ttl_s is not None and report.ttl_s <= 0.0:
@@ -267,11 +325,18 @@ def parse_threat(
             return Rejection("not_georeferenced", "lat/lon given, but the world has no WGS84 frame")
         zone = geo.zone_to_world(report.lat, report.lon, report.radius_m)
         x, y, radius = zone.x_m, zone.y_m, zone.radius_m
+        vx, vy = 0.0, 0.0
+        if report.v_north_m_s is not None and report.v_east_m_s is not None:
+            vx, vy = geo.world_from_north_east(x, y, report.v_north_m_s, report.v_east_m_s)
     else:
         assert report.x is not None and report.y is not None
         x, y, radius = report.x, report.y, report.radius_m
+        vx, vy = report.vx_m_s or 0.0, report.vy_m_s or 0.0
     if not disk_touches_rectangle(x, y, radius, extent):
         return Rejection("off_terrain", "the disk does not touch the terrain")
+    t0_s = None
+    if (vx, vy) != (0.0, 0.0):
+        t0_s = received_s if report.stamp is None else received_s + report.stamp - received_unix_s
     return Threat(
         id=report.id,
         x_m=x,
@@ -279,6 +344,9 @@ def parse_threat(
         radius_m=radius,
         expires_s=expires_s,
         received_s=received_s,
+        vx_m_s=vx,
+        vy_m_s=vy,
+        t0_s=t0_s,
     )
 
 

@@ -85,6 +85,12 @@ def test_valid_report_is_accepted_with_its_fields_and_default_radius() -> None:
         ("t", _json(id="t", x=1, y=1, stamp=RECV_UNIX_S - 10, ttl_s=10), "expired"),
         ("t", _json(id="t", x=-20, y=10, radius_m=19.9), "off_terrain"),
         ("t", _json(id="t", x=52, y=53, radius_m=4.99), "off_terrain"),  # corner gap is 5 m
+        ("t", _json(id="t", x=1, y=1, vx_m_s=1.0), "schema"),  # half a velocity
+        ("t", _json(id="t", x=1, y=1, v_north_m_s=1.0, v_east_m_s=0.0), "schema"),  # wrong frame
+        ("t", _json(id="t", x=1, y=1, vx_m_s=1, vy_m_s=0, v_north_m_s=1, v_east_m_s=0), "schema"),
+        ("t", _json(id="t", x=1, y=1, vx_m_s="1", vy_m_s=0), "schema"),
+        ("t", b'{"id": "t", "x": 1, "y": 1, "vx_m_s": NaN, "vy_m_s": 0}', "non_finite"),
+        ("t", _json(id="t", x=1, y=1, vx_m_s=80.0, vy_m_s=60.001), "speed"),
     ],
 )
 def test_each_rule_rejects_with_its_reason(key: str, payload: bytes, reason: str) -> None:
@@ -319,3 +325,42 @@ def test_counters_add_up() -> None:
     assert (c.received, c.accepted) == (5, 2)
     assert c.rejected == (("not_json", 2), ("radius", 1))
     assert c.received == c.accepted + sum(n for _, n in c.rejected)
+
+
+def test_a_velocity_moves_the_disk_from_its_stamp_or_from_receipt() -> None:
+    stamped = _parse("m", _json(id="m", x=10, y=20, vx_m_s=1.5, vy_m_s=-2, stamp=RECV_UNIX_S - 3))
+    assert isinstance(stamped, Threat) and stamped.moving
+    assert (stamped.vx_m_s, stamped.vy_m_s) == (1.5, -2.0)
+    assert stamped.t0_s == pytest.approx(RECV_S - 3.0)  # the stamp on the caller's clock
+    unstamped = _parse("m", _json(id="m", x=10, y=20, vx_m_s=1.5, vy_m_s=-2))
+    assert isinstance(unstamped, Threat) and unstamped.t0_s == RECV_S
+    # the same line reported later from where the disk has got to is the same zone
+    later = Threat(
+        "m", 10.0 + 1.5 * 4, 20.0 - 2.0 * 4, 10.0, None, RECV_S + 1, 1.5, -2.0, RECV_S + 1
+    )
+    assert later.same_zone(stamped)
+    assert not stamped.same_zone(_parse("m", _json(id="m", x=10, y=20)))  # type: ignore[arg-type]
+
+
+def test_a_north_east_velocity_is_turned_into_world_components() -> None:
+    from pyproj import Geod
+
+    from mission_service.adapters.geodesy import GeoFrame
+    from mission_service.types import GeoReference
+
+    frame = GeoFrame(GeoReference(47.0, 11.7))
+    lat, lon = (float(v[0]) for v in frame.to_wgs84([30.0], [20.0]))
+    got = parse_threat(
+        "g",
+        _json(id="g", lat=lat, lon=lon, v_north_m_s=3.0, v_east_m_s=4.0),
+        received_s=RECV_S,
+        received_unix_s=RECV_UNIX_S,
+        extent=EXTENT,
+        geo=frame,
+    )
+    assert isinstance(got, Threat)
+    # oracle: where pyproj's geodesic puts the disk 1 s later (5 m at azimuth atan2(4, 3))
+    lon1, lat1, _ = Geod(ellps="WGS84").fwd(lon, lat, math.degrees(math.atan2(4.0, 3.0)), 5.0)
+    x1, y1 = (float(v[0]) for v in frame.to_world([lat1], [lon1]))
+    assert got.vx_m_s == pytest.approx(x1 - got.x_m, abs=1e-3)
+    assert got.vy_m_s == pytest.approx(y1 - got.y_m, abs=1e-3)
