@@ -55,7 +55,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     auth = Authenticator(KEY)
-    inbox = ThreatInbox()
+    inbox: ThreatInbox[ThreatEvent] = ThreatInbox()
     seqs = count(1)
     signed = sign_message(
         REPORT, operation="put", key_expr=KEY_EXPR, key=KEY, sender="op", seq=1, stamp=NOW

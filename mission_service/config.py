@@ -219,6 +219,16 @@ class ZenohConfig(_Section):
     (or ``~/.local/state/mission-service/seq``)."""
 
 
+class FleetConfig(_Section):
+    """``[fleet]``: sharing the airspace with the other vehicles on the bus."""
+
+    separation_m: float = Field(default=5.0, gt=0.0, le=1000.0)
+    """Kept from every other vehicle's published trajectory at every instant."""
+    priority: int = Field(default=0, ge=-(2**31), le=2**31 - 1)
+    """Of two vehicles that would come closer, the lower priority gives way (ties: the greater
+    vehicle id)."""
+
+
 class Config(_Section):
     """The whole configuration file."""
 
@@ -227,6 +237,7 @@ class Config(_Section):
     mpc: MpcConfig = MpcConfig()
     mavlink: MavlinkConfig = MavlinkConfig()
     zenoh: ZenohConfig = ZenohConfig()
+    fleet: FleetConfig = FleetConfig()
 
     @model_validator(mode="after")
     def _check_thrust(self) -> Config:

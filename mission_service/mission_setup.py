@@ -18,7 +18,9 @@ from mission_service.adapters.terrain_files import BUNDLED_TERRAIN, load_terrain
 from mission_service.adapters.world_files import load_world
 from mission_service.config import Config, GeoPoint, WorldOrGeo
 from mission_service.core.controller import FlightController
+from mission_service.core.deconflict import FACTORS, DeconflictLimits
 from mission_service.core.flatness import FlatnessParams
+from mission_service.core.fleet import FleetDesk, peer_margin_m
 from mission_service.core.flight_director import DirectorParams, FlightDirector
 from mission_service.core.link_health import Plausibility, StateThresholds
 from mission_service.core.metrics import Limits
@@ -101,6 +103,24 @@ class MissionSetup:
             land_timeout_s=m.land_timeout_s,
             influence_m=self.route.limits.tracking_bound_m + 2.0 * cells,
             flavour=mav.autopilot,
+        )
+
+    @property
+    def speed_max_m_s(self) -> float:
+        """The fastest this vehicle may fly: the cruise, hurried by the largest timing factor
+        (what a peer grows this vehicle's zone by once its trajectory is stale)."""
+        return self.route.limits.speed_m_s * max(FACTORS)
+
+    def fleet_desk(self) -> FleetDesk:
+        """The peers' book for ``[fleet]``: separation plus both tracking bounds and the chord
+        error of 0.5 s samples (:func:`~mission_service.core.fleet.peer_margin_m`)."""
+        limits = self.route.limits
+        acc = DeconflictLimits.for_vehicle(limits).acc_xy_m_s2
+        return FleetDesk(
+            self.cfg.vehicle.id,
+            self.cfg.fleet.priority,
+            self.cfg.fleet.separation_m,
+            peer_margin_m(limits.tracking_bound_m, acc),
         )
 
     def director(self, controller: FlightController | None = None) -> FlightDirector:

@@ -66,13 +66,16 @@ from mission_service.core.director_io import (
     PlanAnswer,
     PlannerFailed,
     PlannerReady,
+    PublishedTrajectory,
     Resume,
     Return,
     Stop,
     TakeOver,
     TickResult,
+    TrafficChanged,
     ZonesChanged,
 )
+from mission_service.core.fleet import parse_trajectory, trajectory_message
 from mission_service.core.flight_director import FlightDirector
 from mission_service.core.metrics import ReplanRecord, ThreatRecord
 from mission_service.core.operator import FlyCommand, SimpleCommand, parse_command
@@ -137,6 +140,8 @@ STARTUP_STATE_WAIT_S = 5.0
 LOOP_HEALTHY_S = 0.5
 """The control loop is healthy (the systemd watchdog is fed) while it ticked this recently."""
 STOP_WAIT_S = 10.0
+TRAFFIC_PERIOD_S = 1.0
+"""With peers about, their tracks are handed to the director again at least this often."""
 """How long a stop waits for the director to hand the vehicle over before closing anyway."""
 GIL_SWITCH_INTERVAL_S = 0.0005
 """Python's default 5 ms hand-over would add up to 5 ms of jitter to the control thread."""
@@ -344,6 +349,10 @@ class MissionService:
         self.worker_factory = worker_factory
         self.t_origin_s = self.clock.monotonic()
         self.desk = ThreatDesk(setup.cfg.mission.threat_margin_m)
+        self.fleet = setup.fleet_desk()
+        self._held_reports: dict[str, bytes] = {}
+        """The raw report of every threat held, by key (answered to late joiners)."""
+        self._traffic_sent_s = -math.inf
         self.events: list[dict[str, Any]] = []
         self.plans: list[dict[str, Any]] = []
         self.last: TickResult | None = None
@@ -597,6 +606,7 @@ class MissionService:
                 return EXIT_OK
             self._drain(loop)
             self._drain_threats()
+            self._drain_traffic()
             self._drain_commands(now)
             self._poll_worker()
             if now - last_status >= STATUS_PERIOD_S:
@@ -729,6 +739,8 @@ class MissionService:
             self._event(e)
         for plan in result.plans:
             self._plan(plan)
+        if result.trajectory is not None and self.bus is not None:
+            self._publish_trajectory(result.trajectory)
         for reply in result.replies:
             self._reply(reply)
         for request in result.plan_requests:
@@ -884,6 +896,7 @@ class MissionService:
                     self._rejections.note(refused, ev.key)
                     continue
                 change = self.desk.remove(ev.threat_id, received)
+                self._held_reports.pop(ev.key, None)
                 if change is not None:
                     self._event_dict("threat_removed", id=ev.threat_id)
                 changes.append(change)
@@ -902,6 +915,8 @@ class MissionService:
                 self._rejections.note(parsed, ev.key)
                 continue
             change = self.desk.report(parsed)
+            if any(t.id == parsed.id for t in self.desk.book.active()):
+                self._held_reports[ev.key] = ev.payload
             if change is not None:
                 record = ThreatRecord(parsed.id, parsed.x_m, parsed.y_m, parsed.radius_m, received)
                 for recorder in self._recorders.values():
@@ -912,10 +927,56 @@ class MissionService:
             changes.append(change)
         for change in self.desk.expire(self.now()):
             self._event_dict("threat_expired", id=change.threat_id)
+            self._held_reports.pop(f"{self.cfg.zenoh.prefix}/threats/{change.threat_id}", None)
             changes.append(change)
+        if changes:
+            bus.set_threat_book(self._held_reports)
         for c in changes:
             if c is not None and self.loop is not None:
                 self._submit(ZonesChanged(c))
+
+    # -- the other vehicles ---------------------------------------------------------------------
+    def _drain_traffic(self) -> None:
+        """Peer trajectories into the fleet desk; the tracks to give way to into the director
+        when they changed, and every second while there are peers (a stale one grows)."""
+        bus = self.bus
+        assert bus is not None
+        changed = False
+        for ev in bus.drain_trajectory_events():
+            if ev.kind == "delete":
+                changed = self.fleet.remove(ev.threat_id) or changed
+                continue
+            peer = parse_trajectory(
+                ev.threat_id,
+                ev.payload,
+                received_s=ev.received_s - self.t_origin_s,
+                received_unix_s=ev.received_unix_s,
+                default_speed_max_m_s=self.setup.speed_max_m_s,
+            )
+            if isinstance(peer, Rejection):
+                self.fleet.reject(peer)
+                self._rejections.note(peer, ev.key)
+                continue
+            changed = self.fleet.update(peer) or changed
+        now = self.now()
+        periodic = bool(self.fleet.peers()) and now - self._traffic_sent_s >= TRAFFIC_PERIOD_S
+        if (changed or periodic) and self.loop is not None:
+            self._traffic_sent_s = now
+            self._submit(TrafficChanged(self.fleet.tracks(now)))
+
+    def _publish_trajectory(self, trajectory: PublishedTrajectory) -> None:
+        assert self.bus is not None
+        geo = self.setup.geo
+        t0_unix = self.clock.wall() - (self.now() - trajectory.t0_s)
+        self.bus.publish_trajectory(
+            trajectory_message(
+                t0_unix,
+                trajectory.points_m,
+                priority=self.cfg.fleet.priority,
+                speed_max_m_s=self.setup.speed_max_m_s,
+                to_wgs84=None if geo is None else geo.waypoints_wgs84,
+            )
+        )
 
     # -- the planner ----------------------------------------------------------------------------
     def _poll_worker(self) -> None:
@@ -982,6 +1043,11 @@ class MissionService:
                 "removed": counters.removed,
                 "expired": counters.expired,
             },
+            "fleet": {
+                "peers": [p.vehicle_id for p in self.fleet.peers()],
+                "stale": list(self.fleet.stale(self.now())),
+                **asdict(self.fleet.counters()),
+            },
             "inbox": asdict(self.bus.inbox_stats()) if self.bus else {},
             "status_queries": asdict(self.bus.status_stats()) if self.bus else {},
             "rejections": self._rejections.counts(),
@@ -1042,6 +1108,8 @@ class MissionService:
             log.exception("restoring the autopilot's settings failed")
         if self.link is None and self._endpoint is not None:
             self._endpoint.close()
+        if self.bus is not None and self.bus.started:
+            self.bus.withdraw_trajectory()
         for closer in (self.worker, self.link, self.bus):
             if closer is not None:
                 try:

@@ -45,13 +45,18 @@ def flight_config(
     mission: dict[str, Any] | None = None,
     mavlink: dict[str, Any] | None = None,
     zenoh: dict[str, Any] | None = None,
+    vehicle: dict[str, Any] | None = None,
+    fleet: dict[str, Any] | None = None,
 ) -> Config:
-    """The demo's configuration with some keys of ``[mission]``, ``[mavlink]``, ``[zenoh]``
-    replaced (validated again)."""
+    """The demo's configuration with some keys of ``[mission]``, ``[mavlink]``, ``[zenoh]``,
+    ``[vehicle]``, ``[fleet]`` replaced (validated again)."""
     data = demo_config(mavlink_port, zenoh_port, **(mission or {})).model_dump(mode="json")
-    for section, extra in (("mavlink", mavlink), ("zenoh", zenoh)):
+    extras = (("mavlink", mavlink), ("zenoh", zenoh), ("vehicle", vehicle), ("fleet", fleet))
+    for section, extra in extras:
         data[section] = {**data[section], **(extra or {})}
     data = {k: {kk: vv for kk, vv in v.items() if vv is not None} for k, v in data.items()}
+    if mission is not None and "goal" in mission and mission["goal"] is None:
+        data["mission"]["goal"] = None  # no mission at start-up: it waits for commands
     return config_from_mapping(data)
 
 
@@ -129,6 +134,8 @@ def flight(
     mission: dict[str, Any] | None = None,
     mavlink: dict[str, Any] | None = None,
     zenoh: dict[str, Any] | None = None,
+    vehicle: dict[str, Any] | None = None,
+    fleet: dict[str, Any] | None = None,
     relay_seed: int | None = None,
     stub_args: tuple[str, ...] = (),
     stub_module: str = "sitl_stub",
@@ -142,7 +149,13 @@ def flight(
     relay seeded so (``Flight.relay``: no faults until the test asks for them)."""
     mav_port = free_port()
     cfg = flight_config(
-        mav_port, free_port(socket.SOCK_STREAM), mission=mission, mavlink=mavlink, zenoh=zenoh
+        mav_port,
+        free_port(socket.SOCK_STREAM),
+        mission=mission,
+        mavlink=mavlink,
+        zenoh=zenoh,
+        vehicle=vehicle,
+        fleet=fleet,
     )
     setup = load_mission(cfg)
     cfg = setup.cfg  # lat/lon positions resolved to world metres

@@ -5,7 +5,15 @@ Key space (INTERFACE.md "Zenoh"), with ``P = {prefix}`` and ``V = P/vehicles/{ve
 * ``P/threats/{threat_id}``: PUT a JSON report, DELETE lifts it (subscribed as ``P/threats/**``);
 * ``V/state``, ``V/plan``, ``V/events``: JSON publications;
 * ``V/status``: a queryable answering the last status snapshot (below);
-* ``V/alive``: a liveliness token while the bus is open.
+* ``V/alive``: a liveliness token while the bus is open;
+* ``V/trajectory``: the reference ahead (:mod:`mission_service.core.fleet`), put by an advanced
+  publisher that keeps the last one for late joiners; the others' are subscribed as
+  ``P/vehicles/*/trajectory`` by an advanced subscriber that asks the publishers it detects
+  late for that last sample (``zenoh.ext``; sessions are timestamped for it). A DELETE on the key
+  (a service's clean exit) forgets that peer;
+* ``P/threats/**`` is also a queryable answering the threats this service holds (their raw
+  reports, as received: signed ones still carry their signature), and the bus asks it once at
+  start-up, so that a service started late learns the threats reported before it.
 
 Every session is opened in peer or client mode with multicast scouting off and, unless the caller
 explicitly allows more, listens on loopback only (Zenoh's own default scouts by multicast and
@@ -17,7 +25,13 @@ interface, Zenoh's default, so it must set them). Every session, built or from a
 (``scouting/gossip/enabled = false``, ``multihop = false``, ``autoconnect = []``: it talks to the
 endpoints configured and to those that dial it, never to peers it has only heard of), and
 messages of at most :data:`MAX_MESSAGE_BYTES` (1 MiB, ``transport/link/rx/max_message_size``;
-Zenoh's default is 1 GiB: a larger message is dropped by Zenoh before any of it reaches Python).
+Zenoh's default is 1 GiB: a larger message is dropped by Zenoh before any of it reaches Python),
+and timestamps (``timestamping/enabled``, which the advanced publisher needs).
+
+Trajectories of peers go through the same kind of inbox as threat reports (the newest per key,
+at most ``MAX_PEERS`` keys per sender) and, with a threat key, through the same authentication
+on Zenoh's thread (their own ``seq`` book: a peer signs its trajectories like a threat report);
+our own trajectory is signed then too.
 
 Threat reports. With ``[zenoh] threat_hmac_key_file`` / ``_env`` every PUT and DELETE on
 ``P/threats/**`` is authenticated *on Zenoh's callback thread, before the inbox*
@@ -58,10 +72,17 @@ from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from types import TracebackType
-from typing import Any, Literal
+from typing import Any, Generic, Literal, Protocol, TypeVar
 
 import numpy as np
 import zenoh
+from zenoh.ext import (
+    AdvancedPublisher,
+    CacheConfig,
+    HistoryConfig,
+    declare_advanced_publisher,
+    declare_advanced_subscriber,
+)
 
 from mission_service.adapters.message_auth import (
     Authenticator,
@@ -73,6 +94,7 @@ from mission_service.adapters.message_auth import (
 )
 from mission_service.adapters.signing import MIN_HMAC_KEY_BYTES, load_key
 from mission_service.config import ZenohConfig
+from mission_service.core.fleet import MAX_TRAJECTORY_BYTES
 from mission_service.core.rate_limit import TokenBucket
 from mission_service.core.signed import (
     DECODE_REASONS,
@@ -99,6 +121,12 @@ can fill it; real reports are under 300 bytes)."""
 
 MAX_MESSAGE_BYTES = 1 << 20
 """The largest Zenoh message a session accepts (``transport/link/rx/max_message_size``)."""
+
+MAX_PEERS = 64
+"""Peer trajectory keys one sender may have pending in the inbox between two drains."""
+
+BOOK_QUERY_TIMEOUT_S = 2.0
+"""How long the start-up query for the threats other services hold is answered."""
 
 STATUS_QUERIES_PER_S = 20.0
 STATUS_BURST = 20
@@ -172,6 +200,7 @@ def restrict_session(conf: zenoh.Config) -> zenoh.Config:
     limit = json.loads(conf.get_json("transport/link/rx/max_message_size"))
     if not isinstance(limit, int) or not 0 < limit <= MAX_MESSAGE_BYTES:
         conf.insert_json5("transport/link/rx/max_message_size", str(MAX_MESSAGE_BYTES))
+    conf.insert_json5("timestamping/enabled", "true")
     return conf
 
 
@@ -262,6 +291,17 @@ class ThreatEvent:
     sender: str | None = None
 
 
+class _Keyed(Protocol):
+    @property
+    def key(self) -> str: ...
+
+    @property
+    def sender(self) -> str | None: ...
+
+
+_Event = TypeVar("_Event", bound=_Keyed)
+
+
 @dataclass(frozen=True)
 class InboxStats:
     """Events that never reached a drain: overwritten by a newer one on its key, dropped (a new
@@ -281,7 +321,7 @@ class StatusStats:
     refused: int
 
 
-class ThreatInbox:
+class ThreatInbox(Generic[_Event]):
     """A bounded, thread-safe map key -> newest event, in order of each key's first arrival.
 
     Only the newest event of a key survives until the next drain: that is the key's current
@@ -299,7 +339,7 @@ class ThreatInbox:
             raise ValueError("max_keys must be at least 1")
         self._max_keys = max_keys
         self._lock = threading.Lock()
-        self._pending: dict[str, ThreatEvent] = {}
+        self._pending: dict[str, _Event] = {}
         self._held: dict[str | None, int] = {}
         self._coalesced = 0
         self._dropped = 0
@@ -307,7 +347,7 @@ class ThreatInbox:
         """Set when an event is pushed (shared with the bus's command queryable, so that one
         wait serves both)."""
 
-    def push(self, event: ThreatEvent) -> None:
+    def push(self, event: _Event) -> None:
         """Keep ``event`` as its key's newest; drop it if the key is new and its sender full."""
         with self._lock:
             previous = self._pending.get(event.key)
@@ -330,7 +370,7 @@ class ThreatInbox:
         with self._lock:
             self._dropped += 1
 
-    def drain(self) -> list[ThreatEvent]:
+    def drain(self) -> list[_Event]:
         """Take every pending event."""
         with self._lock:
             events = list(self._pending.values())
@@ -343,6 +383,18 @@ class ThreatInbox:
         """Totals since the inbox was made (``rejected`` is the bus's to fill in)."""
         with self._lock:
             return InboxStats(self._coalesced, self._dropped)
+
+
+def _seq_counter(unix_clock: Clock) -> Callable[[], int]:
+    """A signer's ``seq`` kept in memory: ``max(unix_clock() in us, last + 1)``."""
+    last = 0
+
+    def next_seq() -> int:
+        nonlocal last
+        last = max(int(unix_clock() * 1e6), last + 1)
+        return last
+
+    return next_seq
 
 
 def _jsonable(value: Any) -> Any:
@@ -436,7 +488,19 @@ class ZenohBus:
         self.clock = clock
         self._unix_clock = unix_clock
         self._wake = threading.Event()
-        self._inbox = ThreatInbox(max_keys, self._wake)
+        self._inbox: ThreatInbox[ThreatEvent] = ThreatInbox(max_keys, self._wake)
+        self._peer_inbox: ThreatInbox[ThreatEvent] = ThreatInbox(MAX_PEERS, self._wake)
+        self._trajectory_auth = None if key is None else Authenticator(key)
+        self._sign = (
+            None
+            if key is None
+            else signer(cfg, key, {}, seq_source=_seq_counter(unix_clock), unix_clock=unix_clock)
+        )
+        self._vehicles_root = f"{cfg.prefix}/vehicles/"
+        self._book: dict[str, bytes] = {}
+        """Raw reports of the threats this service holds, by key (the threat book queryable)."""
+        self._book_lock = threading.Lock()
+        self._trajectory_pub: AdvancedPublisher | None = None
         self.rejections = RejectionLog(log, "threat message", clock=clock)
         """Threat PUTs and DELETEs refused before the inbox, counted and logged at a bounded
         rate."""
@@ -494,7 +558,21 @@ class ZenohBus:
                 session.declare_queryable(f"{self.vehicle_key}/status", self._on_status),
                 session.declare_queryable(f"{self.vehicle_key}/command", self._on_command),
                 session.liveliness().declare_token(f"{self.vehicle_key}/alive"),
+                session.declare_queryable(f"{self._threats_root}**", self._on_book_query),
+                declare_advanced_subscriber(
+                    session,
+                    f"{self._vehicles_root}*/trajectory",
+                    self._on_trajectory,
+                    history=HistoryConfig(detect_late_publishers=True, max_samples=1),
+                ),
             ]
+            self._trajectory_pub = declare_advanced_publisher(
+                session,
+                f"{self.vehicle_key}/trajectory",
+                encoding=_JSON,
+                cache=CacheConfig(max_samples=1),
+                publisher_detection=True,
+            )
             self._publishers = {
                 name: session.declare_publisher(f"{self.vehicle_key}/{name}", encoding=_JSON)
                 for name in ("state", "plan", "events")
@@ -502,6 +580,21 @@ class ZenohBus:
         except zenoh.ZError:
             self.close()
             raise
+        self._ask_threat_books(session)
+
+    def _ask_threat_books(self, session: zenoh.Session) -> None:
+        """Ask every service's threat book once, on a thread (the replies go through
+        :meth:`_on_threat` like any report: authenticated there with a key)."""
+
+        def ask() -> None:
+            try:
+                for reply in session.get(f"{self._threats_root}**", timeout=BOOK_QUERY_TIMEOUT_S):
+                    if reply.ok is not None:
+                        self._on_threat(reply.ok)
+            except Exception:  # the session closed meanwhile: nothing to learn
+                log.debug("threat book query failed", exc_info=True)
+
+        threading.Thread(target=ask, name="threat-book-query", daemon=True).start()
 
     def close(self) -> None:
         """Undeclare everything and close the session; safe to call twice."""
@@ -510,6 +603,7 @@ class ZenohBus:
             return
         self._publishers.clear()
         self._entities.clear()
+        self._trajectory_pub = None
         session.close()  # type: ignore[no-untyped-call]  # zenoh's stub has no return type
 
     @property
@@ -555,6 +649,77 @@ class ZenohBus:
             self._inbox.count_drop()
             return
         self._inbox.push(event)
+
+    def _on_trajectory(self, sample: zenoh.Sample) -> None:
+        """Zenoh's thread: a peer's trajectory (ours is skipped), authenticated with a key, into
+        the peer inbox (``threat_id`` holds the peer's vehicle id); never raises."""
+        try:
+            key = str(sample.key_expr)
+            if key == f"{self.vehicle_key}/trajectory":
+                return
+            deleting = sample.kind == zenoh.SampleKind.DELETE
+            payload = b"" if deleting else sample.payload.to_bytes()[: MAX_TRAJECTORY_BYTES + 1]
+            vehicle_id = key.removeprefix(self._vehicles_root).removesuffix("/trajectory")
+            event = ThreatEvent(
+                key=key,
+                threat_id=vehicle_id,
+                kind="delete" if deleting else "put",
+                payload=payload,
+                received_s=self.clock(),
+                received_unix_s=self._unix_clock(),
+            )
+            if self._trajectory_auth is not None and not deleting:
+                verdict = self._trajectory_auth.check("put", key, payload, event.received_unix_s)
+                if isinstance(verdict, Rejection):
+                    self.rejections.note(verdict, key)
+                    return
+                event = replace(event, sender=verdict.signature.sender)
+        except Exception:
+            self._peer_inbox.count_drop()
+            return
+        self._peer_inbox.push(event)
+
+    def _on_book_query(self, query: Any) -> None:
+        """Zenoh's thread: reply the raw report of every threat held that the selector's key
+        expression covers."""
+        try:
+            wanted = query.key_expr
+            with self._book_lock:
+                book = list(self._book.items())
+            for key, payload in book:
+                if wanted.intersects(zenoh.KeyExpr(key)):
+                    query.reply(key, payload, encoding=_JSON)
+        except Exception:
+            log.debug("threat book reply failed", exc_info=True)
+        finally:
+            with contextlib.suppress(Exception):
+                query.drop()
+
+    def set_threat_book(self, reports: Mapping[str, bytes]) -> None:
+        """The raw reports (by full key) of the threats this service holds now."""
+        with self._book_lock:
+            self._book = dict(reports)
+
+    def drain_trajectory_events(self) -> list[ThreatEvent]:
+        """Every peer trajectory (or DELETE) received since the last drain, newest per key."""
+        return self._peer_inbox.drain()
+
+    def publish_trajectory(self, message: Mapping[str, Any]) -> None:
+        """Put our trajectory (signed with the threat key when there is one)."""
+        pub = self._trajectory_pub
+        if pub is None:
+            raise RuntimeError("ZenohBus is not started")
+        doc = _jsonable(message)
+        if self._sign is not None:
+            doc = self._sign(doc, "put", f"{self.vehicle_key}/trajectory")
+        pub.put(to_json_bytes(doc))
+
+    def withdraw_trajectory(self) -> None:
+        """DELETE our trajectory (a clean exit: the peers forget this vehicle)."""
+        pub = self._trajectory_pub
+        if pub is not None:
+            with contextlib.suppress(zenoh.ZError):
+                pub.delete()
 
     def set_status_snapshot(self, status: Mapping[str, Any]) -> None:
         """What ``.../status`` answers from now on (encoded here, on the caller's thread)."""

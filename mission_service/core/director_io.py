@@ -235,6 +235,15 @@ class DirectorCounters:
 
 
 @dataclass(frozen=True, eq=False)
+class PublishedTrajectory:
+    """What will be flown from ``t0_s`` every 0.5 s (``points_m`` ``(N, 3)``), for
+    ``.../trajectory`` (:mod:`mission_service.core.fleet`)."""
+
+    t0_s: float
+    points_m: FloatArray
+
+
+@dataclass(frozen=True, eq=False)
 class TickResult:
     """Everything one :meth:`FlightDirector.step` decided.
 
@@ -258,4 +267,6 @@ class TickResult:
     fallback: bool = False
     reference_changed: bool = False
     """What will be flown changed this tick (a switch scheduled or made, a timing change, a
-    brake): the trajectory is published again now."""
+    brake)."""
+    trajectory: PublishedTrajectory | None = None
+    """The trajectory ahead to publish: when it changed, and at least once a second."""

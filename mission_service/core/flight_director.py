@@ -78,6 +78,7 @@ from mission_service.core.director_io import (
     PlanAnswer,
     PlannerFailed,
     PlannerReady,
+    PublishedTrajectory,
     Resume,
     Return,
     Stop,
@@ -152,6 +153,8 @@ TRACK_RETRY_S = 2.0
 """Held for a track, a plan toward the goal is asked for again this often."""
 TRACK_REPLANS = 2
 """Replans tried for one conflict before the vehicle holds."""
+TRAJECTORY_PERIOD_S = 1.0
+"""The trajectory ahead is handed out at least this often (and whenever it changes)."""
 HOLD_WATCH_S = 6.0
 """A hover is left when a track's disk would reach it within this."""
 JOIN_TOLERANCE = 1e-6
@@ -344,6 +347,7 @@ class FlightDirector:
         self._next_check_s = -math.inf
         self._track_replans = 0
         self._track_retry_s = -math.inf
+        self._published_s = -math.inf
         self._escaping = False
         self._airborne = False
         """Engaging a vehicle already in the air (:class:`TakeOver`): hold it, no take-off."""
@@ -418,6 +422,13 @@ class FlightDirector:
             self._handle(command, t, tick, out)
         self._sequence(t, tick, quality, out)
         setpoint, record, fallback = self._control(t, tick, quality, p, v, out)
+        changed = flown != (self._reference, self._switch)
+        trajectory = None
+        if changed or t - self._published_s >= TRAJECTORY_PERIOD_S:
+            points = self.trajectory_ahead(t)
+            if points is not None:
+                self._published_s = t
+                trajectory = PublishedTrajectory(t, points)
         return TickResult(
             setpoint=setpoint if self._streaming else None,
             quality=quality,
@@ -432,7 +443,8 @@ class FlightDirector:
             restart_planner=out.restart_planner,
             finished=self._stage is Stage.STOPPED,
             fallback=fallback,
-            reference_changed=flown != (self._reference, self._switch),
+            reference_changed=changed,
+            trajectory=trajectory,
         )
 
     def trajectory_ahead(self, t_s: float) -> FloatArray | None:

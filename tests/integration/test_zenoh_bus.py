@@ -578,3 +578,48 @@ def test_a_busy_listen_port_is_an_input_error(cfg: ZenohConfig, bus: ZenohBus) -
     with pytest.raises(InputError, match="cannot open session"):
         second.start()
     assert not second.started
+
+
+# --- shared airspace ------------------------------------------------------------------------
+
+
+def test_a_late_joiner_learns_the_trajectories_and_threats_already_out(
+    cfg: ZenohConfig, bus: ZenohBus
+) -> None:
+    """The first bus published its trajectory and holds a threat before the second one exists:
+    the second gets the trajectory from the advanced publisher's cache and the threat from the
+    first's threat book; a DELETE of the trajectory (a clean exit) follows."""
+    bus.publish_trajectory({"t0_unix": 1.0, "dt_s": 0.5, "points": [[1.0, 2.0, 3.0]]})
+    report = json.dumps({"id": "old-1", "x": 10.0, "y": 12.0, "radius_m": 4.0}).encode()
+    bus.set_threat_book({f"{PREFIX}/threats/old-1": report})
+    late_cfg = ZenohConfig(
+        listen=(f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}",),
+        connect=cfg.listen,
+        prefix=PREFIX,
+    )
+    with ZenohBus(late_cfg, "late", lambda: STATUS) as late:
+        trajectories: list[ThreatEvent] = []
+
+        def got_trajectory() -> bool:
+            trajectories.extend(late.drain_trajectory_events())
+            return bool(trajectories)
+
+        assert wait_for(got_trajectory, 10.0), "the cached trajectory never came"
+        first = trajectories[0]
+        assert first.key == f"{PREFIX}/vehicles/{VEHICLE}/trajectory"
+        assert first.threat_id == VEHICLE and first.kind == "put"
+        assert json.loads(first.payload)["points"] == [[1.0, 2.0, 3.0]]
+        threat = _Drainer(late).until(f"{PREFIX}/threats/old-1", 10.0)
+        assert threat.payload == report
+        bus.withdraw_trajectory()
+        trajectories.clear()
+        assert wait_for(got_trajectory, 5.0)
+        assert trajectories[-1].kind == "delete"
+        # its own trajectory never comes back to it (a later one of the peer's does)
+        late.publish_trajectory({"t0_unix": 1.0, "dt_s": 0.5, "points": [[0.0, 0.0, 0.0]]})
+        bus.publish_trajectory({"t0_unix": 2.0, "dt_s": 0.5, "points": [[4.0, 5.0, 6.0]]})
+        trajectories.clear()
+        assert wait_for(lambda: got_trajectory() and trajectories[-1].kind == "put", 5.0), (
+            "the peer's next trajectory never came"
+        )
+        assert all(e.threat_id == VEHICLE for e in trajectories)

@@ -12,7 +12,7 @@ import json
 import math
 
 from mission_service.core.deconflict import DeconflictLimits
-from mission_service.core.director_io import TrafficChanged
+from mission_service.core.director_io import PublishedTrajectory, TrafficChanged
 from mission_service.core.fleet import (
     FleetDesk,
     parse_trajectory,
@@ -23,7 +23,6 @@ from mission_service.core.threats import Rejection
 from tests.lockstep_stub import LockstepFlight, lockstep_flight
 
 SEPARATION_M = 5.0
-PUBLISH_S = 1.0
 
 
 class _Vehicle:
@@ -37,13 +36,14 @@ class _Vehicle:
             vid, priority, SEPARATION_M, peer_margin_m(limits.tracking_bound_m, acc)
         )
         self.speed_max = 1.5 * limits.speed_m_s
-        self.next_publish_s = 0.0
 
-    def publication(self, t_s: float) -> bytes | None:
-        points = self.flight.director.trajectory_ahead(t_s)
-        if points is None:
-            return None
-        msg = trajectory_message(t_s, points, priority=self.priority, speed_max_m_s=self.speed_max)
+    def publication(self, trajectory: PublishedTrajectory) -> bytes:
+        msg = trajectory_message(
+            trajectory.t0_s,
+            trajectory.points_m,
+            priority=self.priority,
+            speed_max_m_s=self.speed_max,
+        )
         return json.dumps(msg).encode()
 
     def receive(self, sender: str, payload: bytes, t_s: float) -> None:
@@ -64,11 +64,10 @@ def _fly_together(vehicles: list[_Vehicle], limit_s: float) -> float:
         for v in vehicles:
             assert abs(v.flight.run.t_s - t) < 1e-9
             result = v.flight.run.step()
-            if result.reference_changed or t >= v.next_publish_s:
-                v.next_publish_s = t + PUBLISH_S
-                payload = v.publication(t)
+            if result.trajectory is not None:
+                payload = v.publication(result.trajectory)
                 for other in vehicles:
-                    if other is not v and payload is not None:
+                    if other is not v:
                         other.receive(v.id, payload, t)
         a, b = (v.flight.plant.true_position_enu_m()[:2] for v in vehicles)
         closest = min(closest, math.hypot(*(a - b)))
