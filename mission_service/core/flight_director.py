@@ -155,7 +155,7 @@ TRACK_REPLANS = 2
 """Replans tried for one conflict before the vehicle holds."""
 TRAJECTORY_PERIOD_S = 1.0
 """The trajectory ahead is handed out at least this often (and whenever it changes)."""
-HOLD_WATCH_S = 6.0
+HOLD_WATCH_S = 10.0
 """A hover is left when a track's disk would reach it within this."""
 JOIN_TOLERANCE = 1e-6
 """A plan whose start differs more than this (m, m/s, m/s^2) from the state flown at its switch is
@@ -1478,6 +1478,11 @@ class FlightDirector:
             "track": conflict.track_id,
             "conflict_in_s": round(conflict.t_s - t, 3),
         }
+        if self._escaping or conflict.t_s - t <= 2.0 * self.params.period_s:
+            # in it already, or leaving: only a way out of what the tracks sweep helps
+            if self._outstanding is None or not self._outstanding.escape:
+                self._evade(t, out, fields)
+            return
         soon = conflict.t_s - t <= self.params.brake_lookahead_s + self._lead_s
         if replans_left and self._outstanding is None:
             self._track_replans += 1
@@ -1491,6 +1496,14 @@ class FlightDirector:
         self._brake(t, out, reason="deconflict", track=conflict.track_id)
         self._track_retry_s = t + TRACK_RETRY_S
 
+    def _evade(self, t: float, out: _Outputs, fields: dict[str, Any]) -> None:
+        """Leave by a planned path to the nearest point outside what the tracks sweep, and hold
+        there (event ``deconflict``, ``answer="evade"``)."""
+        assert self._reference is not None
+        here = self._reference.sample(t)[0]
+        self._emit(out, "deconflict", t, answer="evade", **fields)
+        self._escape(t, out, goal=(float(here[0]), float(here[1])))
+
     def _watch_hover(self, t: float, out: _Outputs, tracks: Sequence[MovingDisk]) -> None:
         """A hover (held, at the goal, landing) that a track would reach is left by a planned
         path; held for a track, the goal is asked for again every ``TRACK_RETRY_S``."""
@@ -1498,16 +1511,9 @@ class FlightDirector:
         here = self._reference.sample(t)[0][:2]
         conflict = hold_conflict(here, t, HOLD_WATCH_S, tracks, self._deconflict)
         if conflict is not None:
-            if not self._escaping and self._outstanding is None:
-                self._emit(
-                    out,
-                    "deconflict",
-                    t,
-                    answer="evade",
-                    track=conflict.track_id,
-                    conflict_in_s=round(conflict.t_s - t, 3),
-                )
-                self._escape(t, out, goal=(float(here[0]), float(here[1])))
+            if not self._escaping and (self._outstanding is None or not self._outstanding.escape):
+                fields = {"track": conflict.track_id, "conflict_in_s": round(conflict.t_s - t, 3)}
+                self._evade(t, out, fields)
             return
         held = self._phase.phase is Phase.TRACK or (
             self._phase.phase is Phase.PAUSE and self._pause_reason == "evaded"
