@@ -45,6 +45,15 @@ def _floats(text: str, n_min: int, n_max: int, what: str) -> tuple[float, ...]:
     return values
 
 
+def _pair(text: str) -> tuple[float, float]:
+    """``--velocity VX,VY`` (a bad value is a usage error: one line, exit 2)."""
+    try:
+        a, b = _floats(text, 2, 2, "--velocity")
+    except InputError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+    return a, b
+
+
 def _plan_document(path: Any, plan_ms: float, frame: Any) -> dict[str, Any]:
     doc: dict[str, Any] = {
         "planner": path.planner,
@@ -255,9 +264,13 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    from mission_service.demo import run_demo
+    if args.vehicles == 1:
+        from mission_service.demo import run_demo
 
-    return run_demo(Path(args.out))
+        return run_demo(Path(args.out))
+    from mission_service.fleet_demo import run_fleet_demo
+
+    return run_fleet_demo(Path(args.out), args.vehicles)
 
 
 def _zenoh_section(config: str | None) -> Any:
@@ -277,6 +290,7 @@ def _cmd_threat_add(args: argparse.Namespace) -> int:
         args.radius_m,
         args.ttl_s,
         wgs84=args.wgs84,
+        velocity=args.velocity,
     )
     print(f"threat {args.id} published{'' if matched else ' (no subscriber matched)'}")
     return 0
@@ -410,6 +424,14 @@ def build_parser() -> argparse.ArgumentParser:
 
     d = sub.add_parser("demo", help="the embedded demo: SITL stub + service + threat on loopback")
     d.add_argument("--out", default="out/demo")
+    d.add_argument(
+        "--vehicles",
+        type=int,
+        choices=range(1, 6),
+        default=1,
+        metavar="N",
+        help="N (1..5) vehicles on crossing missions, each with its own stub and service",
+    )
     d.set_defaults(func=_cmd_demo)
 
     th = sub.add_parser("threat", help="publish threat reports over Zenoh")
@@ -421,6 +443,12 @@ def build_parser() -> argparse.ArgumentParser:
     ta.add_argument("--radius-m", type=float, default=10.0)
     ta.add_argument("--ttl-s", type=float)
     ta.add_argument("--wgs84", action="store_true", help="X Y are LAT LON in degrees")
+    ta.add_argument(
+        "--velocity",
+        type=_pair,
+        metavar="VX,VY",
+        help="a moving threat: m/s east,north (with --wgs84: north,east)",
+    )
     ta.add_argument("--config")
     ta.set_defaults(func=_cmd_threat_add)
     tr = thsub.add_parser("remove", help="DELETE a threat")

@@ -946,6 +946,7 @@ def publish_threat(
     unix_clock: Clock = time.time,
     seq_source: Callable[[], int] | None = None,
     wgs84: bool = False,
+    velocity: tuple[float, float] | None = None,
 ) -> bool:
     """PUT a threat report on ``{prefix}/threats/{threat_id}`` (``mission-service threat add``);
     with ``wgs84`` the centre ``(x, y)`` is ``(lat, lon)`` in degrees.
@@ -955,12 +956,19 @@ def publish_threat(
     Without a stamp, ``ttl_s`` counts from the service's receipt. With a threat HMAC key in
     ``cfg`` (its variable read from ``environ``, default ``os.environ``) the report is signed
     (:func:`signer`: ``stamp = unix_clock()``, the next ``seq``). Returns whether a subscriber
-    matched within ``match_timeout_s``.
+    matched within ``match_timeout_s``. ``velocity`` makes it a moving threat: ``(vx, vy)`` m/s in
+    the world frame, or ``(north, east)`` with ``wgs84``; the report is then stamped
+    ``unix_clock()`` (the disk moves from there).
     """
+    moving: dict[str, float] = {}
+    if velocity is not None:
+        names = ("v_north_m_s", "v_east_m_s") if wgs84 else ("vx_m_s", "vy_m_s")
+        moving = {names[0]: velocity[0], names[1]: velocity[1], "stamp": unix_clock()}
     try:
         report = ThreatReport.model_validate(
             {"id": threat_id, "radius_m": radius_m, "ttl_s": ttl_s}
             | ({"lat": x, "lon": y} if wgs84 else {"x": x, "y": y})
+            | moving
         )
     except ValueError as err:
         raise InputError(f"threat {threat_id!r}: {str(err).splitlines()[0]}") from None
