@@ -106,6 +106,7 @@ ORIGIN_WAIT_S = 2.0
 STATUSTEXT_SEVERITY = {
     "mission_accepted": mavlink2.MAV_SEVERITY_INFO,
     "mission_started": mavlink2.MAV_SEVERITY_INFO,
+    "returning": mavlink2.MAV_SEVERITY_INFO,
     "mission_completed": mavlink2.MAV_SEVERITY_INFO,
     "replanned": mavlink2.MAV_SEVERITY_INFO,
     "command_refused": mavlink2.MAV_SEVERITY_NOTICE,
@@ -140,9 +141,9 @@ STARTUP_STATE_WAIT_S = 5.0
 LOOP_HEALTHY_S = 0.5
 """The control loop is healthy (the systemd watchdog is fed) while it ticked this recently."""
 STOP_WAIT_S = 10.0
+"""How long a stop waits for the director to hand the vehicle over before closing anyway."""
 TRAFFIC_PERIOD_S = 1.0
 """With peers about, their tracks are handed to the director again at least this often."""
-"""How long a stop waits for the director to hand the vehicle over before closing anyway."""
 GIL_SWITCH_INTERVAL_S = 0.0005
 """Python's default 5 ms hand-over would add up to 5 ms of jitter to the control thread."""
 
@@ -200,9 +201,13 @@ class ControlLoop:
         home_world_m: np.ndarray,
         flavour: str,
         position_check: PositionCheck | None = None,
+        wake_supervisor: Callable[[], None] = lambda: None,
     ) -> None:
         self.director = director
         self.position_check = position_check
+        self.wake_supervisor = wake_supervisor
+        """Called after a tick that asks the supervisor for something at once (a plan, a reply
+        to a command, a vehicle request), so that it does not wait for its own next tick."""
         self.link = link
         self.clock = clock
         self.t_origin_s = t_origin_s
@@ -284,6 +289,8 @@ class ControlLoop:
                 set_attitude_target_rates(link.mav, link.time_boot_ms(), link.target_system, 1, sp)
             )
         self.outbox.put(Outgoing(result, step_us, self.clock.wall()))
+        if result.plan_requests or result.replies or result.vehicle_requests:
+            self.wake_supervisor()
 
 
 class Commander:
@@ -582,7 +589,14 @@ class MissionService:
         geo = self.setup.geo
         check = None if geo is None else PositionCheck(geo, self.setup.home_world_m)
         loop = ControlLoop(
-            director, link, self.clock, self.t_origin_s, self.setup.home_world_m, flavour, check
+            director,
+            link,
+            self.clock,
+            self.t_origin_s,
+            self.setup.home_world_m,
+            flavour,
+            check,
+            wake_supervisor=self.bus.wake,
         )
         self.loop = loop
         self._commander = Commander(link, flavour, loop.commands)
@@ -874,7 +888,7 @@ class MissionService:
                 "events": mine,
                 "plans": [p for p in self.plans if p.get("mission_id") == mission_id],
                 "status": self._snapshot,
-                "terrain": str(self.cfg.mission.terrain or "bundled"),
+                **self.setup.world_files(),
             }
         )
 

@@ -1,6 +1,7 @@
 """``simulate`` on the bundled mission: every constraint on every row, against oracles here.
 
-The bounds are recomputed in this file from Table 3.1 and the thrust limit (3.2); the corridor is
+The bounds are recomputed in this file from Table 3.1 and the thrust limit (3.2) (the acceleration
+boxes the MPC enforces, not Table 3.1's 20 m/s^2); the corridor is
 the horizontal distance from the planned polyline computed here segment by segment; the height
 above terrain is the log's own position against scipy's bilinear interpolation of the grid.
 """
@@ -15,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from scipy.interpolate import RegularGridInterpolator
+from scipy.optimize import brentq
 
 from mission_service.config import Config, load_config
 from mission_service.core.metrics import LogRow
@@ -46,6 +48,14 @@ def _distance_to_polyline(xy: np.ndarray, poly: np.ndarray) -> float:
     return best
 
 
+def _thrust_box_m_s2(f_max: float) -> float:
+    """The largest ``s`` with the corner ``(s, s, s)`` of the box inside the thrust limit (3.2),
+    ``2 s^2 + (g + s)^2 = f_max^2``, found numerically: 7.07 m/s^2 at f_max = 2 g (Table 3.1's
+    20 m/s^2 is never reached)."""
+    g = GRAVITY_M_S2
+    return float(brentq(lambda s: 2 * s * s + (g + s) ** 2 - f_max**2, 0.0, f_max))
+
+
 def _tracked(rows: list[LogRow]) -> list[LogRow]:
     return [r for r in rows if r.phase in ("track", "hold")]
 
@@ -54,10 +64,11 @@ def _check_every_row(result: OfflineResult, cfg: Config) -> None:
     rows = result.rows
     terrain = load_mission(cfg).terrain
     g, f_max = GRAVITY_M_S2, GRAVITY_M_S2 / cfg.vehicle.hover_thrust
+    box = _thrust_box_m_s2(f_max)
     for r in rows:
         assert max(abs(r.jx), abs(r.jy), abs(r.jz)) <= 70.0 + 1e-6  # (3.4)
-        assert max(abs(r.ax), abs(r.ay)) <= 20.0 + 1e-6  # (3.6)
-        assert r.az >= 5.0 - g - 1e-6  # f_min - g (3.6)
+        assert max(abs(r.ax), abs(r.ay)) <= box + 1e-6  # (3.6), the box the MPC enforces
+        assert 5.0 - g - 1e-6 <= r.az <= box + 1e-6  # f_min - g (3.6)
         thrust = math.sqrt(r.ax**2 + r.ay**2 + (r.az + g) ** 2)
         assert 5.0 - 1e-6 <= thrust <= f_max + 1e-6  # (3.2)
         assert 0.0 <= r.thrust <= 1.0
@@ -153,3 +164,39 @@ def test_rigid_model_with_the_stub_physics_and_frame_conversion() -> None:
     assert max_err <= 0.4, max_err
     terrain = load_mission(cfg).terrain
     assert min(r.z - float(terrain.height_at(r.x, r.y)) for r in result.rows) > 0.0
+
+
+def test_the_thesis_threat_of_10_m_is_kept_after_the_replan_and_the_run_repeats_exactly() -> None:
+    """Figs. 6.6/6.7 offline (section 6.4): a 10 m threat at 60 % of the planned path, reported
+    9.9 s into the track (where the demo reports it); the flown track keeps 10 m from its
+    centre once the replan flies, and a second run gives the same rows."""
+    cfg = _config(speed_m_s=2.0)
+    threat = ScriptedThreat(25.5, 32.5, 10.0, 9.9)
+    first = run_offline(cfg, "ideal", threats=(threat,))
+    again = run_offline(cfg, "ideal", threats=(threat,))
+    flown = (
+        "t",
+        "phase",
+        "x",
+        "y",
+        "z",
+        "ref_x",
+        "ref_y",
+        "ref_z",
+        "jx",
+        "jy",
+        "jz",
+        "plan_version",
+    )
+
+    def state(result: OfflineResult) -> list[tuple[object, ...]]:
+        return [tuple(getattr(r, n) for n in flown) for r in result.rows]
+
+    assert state(first) == state(again)  # (solve_us, the wall-clock step time, differs)
+    rows = first.rows
+    assert first.summary["reached_goal"] is True and first.summary["constraint_violations"] == 0
+    k = next(i for i, r in enumerate(rows) if r.plan_version >= 2)
+    gap = min(math.hypot(r.x - threat.x_m, r.y - threat.y_m) for r in rows[k:])
+    assert threat.radius_m <= gap <= threat.radius_m + 2.0  # kept, and the detour is close
+    # (from the plan in force at each row)
+    assert first.summary["max_path_deviation_m"] <= 0.5
