@@ -44,6 +44,7 @@ from mission_service.core.spacetime import (
     TimeWarp,
     chord_error_m,
     first_conflict,
+    is_clear,
     swept_zones,
 )
 from mission_service.types import FloatArray, NoFlyZone
@@ -182,6 +183,8 @@ def best_timing(
         )
         candidates.extend(TimeWarp(t_s, ramp, factor, hold) for hold in HOLDS_S)
     candidates.sort(key=lambda w: (abs(w.delay_s), w.factor > 1.0))
+    # the track in conflict first: most candidates that fail, fail against it
+    ordered = sorted(tracks, key=lambda track: track.id != conflict.track_id)
     for warp in candidates:
         if abs(warp.delay_s) > max_delay_s:
             break
@@ -189,7 +192,7 @@ def best_timing(
         ts = _times(t_s, t_end)
         sigma = warp.evaluate(ts)[0]
         xy = np.column_stack([np.interp(sigma, grid, p[:, i]) for i in range(2)])
-        if first_conflict(ts, xy, tracks, limits.margin_m) is not None:
+        if not is_clear(ts, xy, ordered, limits.margin_m):
             continue
         retimed = Retimed(reference, warp)
         if not _within_limits(retimed, t_s, limits):

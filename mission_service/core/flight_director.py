@@ -1464,6 +1464,15 @@ class FlightDirector:
         if conflict is None:
             self._track_replans = 0
             return
+        fields: dict[str, Any] = {
+            "track": conflict.track_id,
+            "conflict_in_s": round(conflict.t_s - t, 3),
+        }
+        if conflict.t_s - t <= 2.0 * self.params.period_s:
+            # in it already: no timing change from now moves what is flown now, only a way out
+            if self._outstanding is None or not self._outstanding.escape:
+                self._evade(t, out, fields)
+            return
         replans_left = self._track_replans < TRACK_REPLANS
         timing = best_timing(
             self._reference,
@@ -1477,12 +1486,8 @@ class FlightDirector:
             self._reference = timing.reference
             self._emit(out, "deconflict", t, **timing.fields())
             return
-        fields: dict[str, Any] = {
-            "track": conflict.track_id,
-            "conflict_in_s": round(conflict.t_s - t, 3),
-        }
-        if self._escaping or conflict.t_s - t <= 2.0 * self.params.period_s:
-            # in it already, or leaving: only a way out of what the tracks sweep helps
+        if self._escaping:
+            # leaving: only a way out of what the tracks sweep helps
             if self._outstanding is None or not self._outstanding.escape:
                 self._evade(t, out, fields)
             return

@@ -58,6 +58,10 @@ _S_PRIME_MAX = 1.875
 """``max |S'|`` of the smootherstep (at u = 1/2)."""
 _S_SECOND_MAX = 10.0 / math.sqrt(3.0)
 """``max |S''|`` of the smootherstep (at u = (3 -+ sqrt 3) / 6)."""
+INVERSE_POINTS = 64
+INVERSE_ROUNDS = 9
+""":meth:`TimeWarp.inverse` narrows its bracket ``INVERSE_POINTS`` times per round: 64^9 = 2^54,
+as fine as 54 bisection steps at the cost of 9 vectorised evaluations."""
 SWEPT_COVER = math.sqrt(1.25)
 """Disks of radius ``R * SWEPT_COVER`` every ``R`` along a segment cover its capsule of radius
 ``R``: a point of the capsule is within ``R/2`` along and ``R`` across of a disk's centre."""
@@ -192,6 +196,20 @@ def first_conflict(
     return best
 
 
+def is_clear(
+    times_s: FloatArray,
+    xy_m: FloatArray,
+    tracks: Sequence[MovingDisk],
+    margin_m: float,
+) -> bool:
+    """Whether the reference through ``(times_s, xy_m)`` keeps ``margin_m`` from every track's
+    disk: :func:`first_conflict` is None, but it stops at the first track that conflicts (put the
+    likeliest first)."""
+    return times_s.size < 2 or all(
+        bool(np.all(clearance(times_s, xy_m, track)[0] >= margin_m)) for track in tracks
+    )
+
+
 def swept_zones(
     track: MovingDisk,
     t_from_s: float,
@@ -289,12 +307,12 @@ class TimeWarp:
         if sigma_s >= end_sigma:
             return sigma_s + self.delay_s
         lo, hi = self.start_s, self.end_s
-        for _ in range(60):
-            mid = 0.5 * (lo + hi)
-            if float(self.evaluate(mid)[0][0]) >= sigma_s:
-                hi = mid
-            else:
-                lo = mid
+        for _ in range(INVERSE_ROUNDS):  # each round: one vectorised evaluation, 1/64 the bracket
+            grid = np.linspace(lo, hi, INVERSE_POINTS + 1)
+            k = int(np.searchsorted(self.evaluate(grid)[0], sigma_s, side="left"))
+            lo, hi = float(grid[max(k - 1, 0)]), float(grid[min(k, INVERSE_POINTS)])
+            if hi - lo <= 1e-12 * max(1.0, abs(hi)):
+                break
         return hi
 
     @staticmethod

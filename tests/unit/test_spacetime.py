@@ -20,6 +20,7 @@ from mission_service.core.spacetime import (
     TimeWarp,
     clearance,
     first_conflict,
+    is_clear,
     swept_zones,
 )
 
@@ -85,6 +86,24 @@ def test_piecewise_tracks_and_growth_match_dense_sampling(seed: int) -> None:
     # relative motion covers in half a step (speeds here are below 60 m/s)
     assert value.min() <= dense + 1e-9
     assert value.min() >= dense - 60.0 * step
+
+
+def test_is_clear_agrees_with_dense_sampling_whatever_the_track_order() -> None:
+    # vehicle east at 2 m/s along y = 0; one track crosses its path at t = 10 s (x = 20), the
+    # other stays 10 m north of it all along
+    times = np.linspace(0.0, 20.0, 201)
+    xy = np.column_stack([2.0 * times, np.zeros_like(times)])
+    crossing = MovingDisk.constant("cross", 20.0, -10.0, 0.0, 1.0, 0.0, 2.0)
+    beside = MovingDisk.constant("beside", 0.0, 10.0, 2.0, 0.0, 0.0, 2.0)
+    dense_t = np.linspace(0.0, 20.0, 20001)
+    dense_xy = np.column_stack([2.0 * dense_t, np.zeros_like(dense_t)])
+    for margin in (0.5, 9.0):
+        for tracks in ([crossing, beside], [beside, crossing], [beside]):
+            sampled = min(
+                float((np.hypot(*(dense_xy - tr.centre_at(dense_t)).T) - tr.radius_m).min())
+                for tr in tracks
+            )
+            assert is_clear(times, xy, tracks, margin) is (sampled >= margin), (margin, tracks)
 
 
 def test_swept_zones_cover_the_capsule() -> None:
