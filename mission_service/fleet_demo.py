@@ -23,6 +23,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -48,6 +49,8 @@ THREAT_ID = "fleet-demo-threat"
 THREAT_START_XY = (-2.0, 20.0)
 THREAT_SPEED_M_S = 1.0
 THREAT_RADIUS_M = 3.0
+THREAT_MARGIN_M = 1.0
+"""``[mission] threat_margin_m`` of the vehicles' configs (the default)."""
 THREAT_AFTER_S = 4.0
 READY_TIMEOUT_S = 90.0
 MISSION_TIMEOUT_S = 240.0
@@ -94,6 +97,7 @@ def _config_text(v: Vehicle, dial: list[str]) -> str:
             "alpha = 2.0",
             "speed_m_s = 2.0",
             "hold_s = 1.0",
+            f"threat_margin_m = {THREAT_MARGIN_M}",
             "[mavlink]",
             f'url = "udpin:127.0.0.1:{v.mavlink_port}"',
             "[zenoh]",
@@ -228,11 +232,29 @@ def _draw(vehicles: list[Vehicle], logs: dict[str, list[LogRow]], stamp: float, 
     return path
 
 
-def run_fleet_demo(out_dir: Path, n: int) -> int:
-    """Fly ``n`` crossing missions (module docstring); 0 when every mission completed with every
-    pair at least ``SEPARATION_M`` apart and every vehicle clear of the threat's radius."""
-    if not 2 <= n <= MAX_VEHICLES:
-        raise InputError(f"--vehicles: {n} not in 2..{MAX_VEHICLES}")
+@dataclass
+class FleetRun:
+    """What :func:`fly_fleet` left: the vehicles, the threat's stamp (Unix s), the events seen on
+    the bus, the wall time from the first process started to the last mission ended, and whether
+    every mission ended in time."""
+
+    vehicles: list[Vehicle]
+    stamp_unix: float
+    events: _Events
+    wall_s: float
+    in_time: bool
+
+
+Hook = Callable[[zenoh.Session, list[Vehicle]], Callable[[], None]]
+"""Started with the demo's session once the stubs run; returns what stops it."""
+
+
+def fly_fleet(out_dir: Path, n: int, hook: Hook | None = None) -> FleetRun:
+    """Fly ``n`` (1 to ``MAX_VEHICLES``) crossing missions (module docstring) into
+    ``out_dir/uav<k>/``; every process it starts is stopped before it returns or raises (also on
+    Ctrl-C). RuntimeError when a service does not come up."""
+    if not 1 <= n <= MAX_VEHICLES:
+        raise InputError(f"--vehicles: {n} not in 1..{MAX_VEHICLES}")
     out_dir.mkdir(parents=True, exist_ok=True)
     vehicles = [
         Vehicle(
@@ -246,13 +268,14 @@ def run_fleet_demo(out_dir: Path, n: int) -> int:
         )
         for k, (s, g) in enumerate(crossing_missions(n))
     ]
-    services: list[subprocess.Popen[bytes]] = []
-    stubs: list[subprocess.Popen[bytes]] = []
+    procs: list[subprocess.Popen[bytes]] = []
     listens = [v.listen for v in vehicles]
     cfg = ZenohConfig(listen=(), connect=tuple(listens), prefix=PREFIX)
-    session: zenoh.Session | None = None
-    events: _Events | None = None
-    stamp = math.nan
+    t0 = time.monotonic()
+    session = zenoh.open(zenoh_config("peer", (), listens))
+    events = _Events(session)
+    stop_hook: Callable[[], None] | None = None
+    in_time = True
     try:
         for k, v in enumerate(vehicles):
             v.folder.mkdir(parents=True, exist_ok=True)
@@ -260,16 +283,16 @@ def run_fleet_demo(out_dir: Path, n: int) -> int:
             config.write_text(_config_text(v, listens[:k]), encoding="utf-8")
             with (v.folder / "service.log").open("wb") as log:
                 command = _commands(v, config)[1]
-                services.append(subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT))
-        session = zenoh.open(zenoh_config("peer", (), listens))
-        events = _Events(session)
+                procs.append(subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT))
+        services = list(procs)
         _wait_ready(vehicles, session, services)
         print(f"[fleet demo] {n} services up; starting their {n} autopilots together", flush=True)
         for v in vehicles:
-            command = _commands(v, v.folder / "config.toml")[0]
-            stubs.append(
-                subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-            )
+            with (v.folder / "stub.log").open("wb") as log:
+                command = _commands(v, v.folder / "config.toml")[0]
+                procs.append(subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT))
+        if hook is not None:
+            stop_hook = hook(session, vehicles)
         time.sleep(THREAT_AFTER_S)
         stamp = time.time()
         publish_threat(
@@ -287,28 +310,47 @@ def run_fleet_demo(out_dir: Path, n: int) -> int:
                 p.wait(timeout=max(deadline - time.monotonic(), 0.1))
             except subprocess.TimeoutExpired:
                 print("[fleet demo] not every mission ended in time", flush=True)
+                in_time = False
                 break
     finally:
-        if events is not None:
-            events.close()
-        if session is not None:
-            session.close()  # type: ignore[no-untyped-call]
-        for p in (*services, *stubs):
+        if stop_hook is not None:
+            stop_hook()
+        events.close()
+        session.close()  # type: ignore[no-untyped-call]
+        for p in procs:
             stop_process(p)
-    return _report(vehicles, out_dir, stamp, events)
+    return FleetRun(vehicles, stamp, events, time.monotonic() - t0, in_time)
 
 
-def _report(vehicles: list[Vehicle], out_dir: Path, stamp: float, events: _Events | None) -> int:
+def run_fleet_demo(out_dir: Path, n: int) -> int:
+    """``mission-service demo --vehicles n`` (2 to 5): fly, print the closest approaches, draw the
+    top view; 0 when every mission completed with every pair at least ``SEPARATION_M`` apart and
+    every vehicle outside the threat's radius, 1 otherwise, 3 when the fleet did not come up."""
+    if not 2 <= n <= MAX_VEHICLES:
+        raise InputError(f"--vehicles: {n} not in 2..{MAX_VEHICLES}")
+    try:
+        run = fly_fleet(out_dir, n)
+    except RuntimeError as err:
+        print(f"mission-service: fleet demo: {err}", file=sys.stderr)
+        return 3
+    return _report(run, out_dir)
+
+
+def _report(run: FleetRun, out_dir: Path) -> int:
+    vehicles, stamp, events = run.vehicles, run.stamp_unix, run.events
     logs: dict[str, list[LogRow]] = {}
     for v in vehicles:
         path = v.folder / "flight.csv"
         if path.is_file():
             logs[v.vehicle_id] = read_flight_log(path)
-    ok = len(logs) == len(vehicles)
+    ok = len(logs) == len(vehicles) and run.in_time
+    doc: dict[str, Any] = {"vehicles": len(vehicles), "wall_s": round(run.wall_s, 1)}
     print("vehicle  priority  completed  answers (deconflict events)")
     for v in vehicles:
-        done = bool(events and events.of(v.vehicle_id, "mission_completed"))
-        answers = [e.get("answer") for e in events.of(v.vehicle_id, "deconflict")] if events else []
+        done = bool(events.of(v.vehicle_id, "mission_completed"))
+        answers = [e.get("answer") for e in events.of(v.vehicle_id, "deconflict")]
+        doc.setdefault("completed", {})[v.vehicle_id] = done
+        doc.setdefault("answers", {})[v.vehicle_id] = answers
         ok = ok and done
         said = ", ".join(map(str, answers)) or "-"
         print(f"{v.vehicle_id:<8} {v.priority:>8}  {done!s:<9}  {said}")
@@ -318,16 +360,24 @@ def _report(vehicles: list[Vehicle], out_dir: Path, stamp: float, events: _Event
             if a.vehicle_id in logs and b.vehicle_id in logs:
                 d = closest_pair(logs[a.vehicle_id], logs[b.vehicle_id])
                 ok = ok and d >= SEPARATION_M
+                doc.setdefault("pair_min_m", {})[f"{a.vehicle_id}-{b.vehicle_id}"] = round(d, 3)
                 print(f"  {a.vehicle_id} - {b.vehicle_id}: {d:6.2f} m")
-    print(f"closest approach to the threat's centre (radius {THREAT_RADIUS_M:g} m):")
+    print(
+        f"closest approach to the threat's centre (radius {THREAT_RADIUS_M:g} m, "
+        f"kept with threat_margin_m: {THREAT_RADIUS_M + THREAT_MARGIN_M:g} m):"
+    )
     for v in vehicles:
         if v.vehicle_id in logs and math.isfinite(stamp):
             d = closest_to_threat(logs[v.vehicle_id], stamp)
             ok = ok and d >= THREAT_RADIUS_M
+            doc.setdefault("threat_min_m", {})[v.vehicle_id] = round(d, 3)
             print(f"  {v.vehicle_id}: {d:6.2f} m")
     if logs:
         try:
             print(f"figure: {_draw(vehicles, logs, stamp, out_dir)}")
         except ImportError as err:
             print(f"no figure ({err}); install the 'plot' extra")
+    doc["ok"] = ok
+    print(f"wall time {run.wall_s:.0f} s; {'every check passed' if ok else 'FAILED'}")
+    (out_dir / "fleet_summary.json").write_text(json.dumps(doc, indent=1) + "\n", encoding="utf-8")
     return 0 if ok else 1

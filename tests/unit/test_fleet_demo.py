@@ -10,7 +10,14 @@ import numpy as np
 import pytest
 
 from mission_service.core.metrics import LogRow
-from mission_service.fleet_demo import CENTRE_XY, closest_pair, crossing_missions
+from mission_service.fleet_demo import (
+    CENTRE_XY,
+    THREAT_SPEED_M_S,
+    THREAT_START_XY,
+    closest_pair,
+    closest_to_threat,
+    crossing_missions,
+)
 
 
 @pytest.mark.parametrize("n", [2, 3, 5])
@@ -52,6 +59,22 @@ def test_closest_pair_matches_the_analytic_crossing() -> None:
     b = _rows(tb, np.column_stack([np.full_like(tb, 10.0), 2.0 * (tb - 3.0) - 10.0]))
     # relative position (2t - 10, 16 - 2t): closest at t = 6.5 s, |(3, 3)| = 4.243 m
     assert closest_pair(a, b) == pytest.approx(math.hypot(3.0, 3.0), abs=1e-3)
+
+
+def test_closest_to_threat_matches_the_analytic_pass() -> None:
+    # a vehicle flying north at 1 m/s through x = 8 while the disk centre runs east along
+    # y = y0 at v from x0, both from the stamp: relative position (8 - x0 - v t, t - 4 - y0)
+    x0, y0 = THREAT_START_XY
+    v = THREAT_SPEED_M_S
+    ts = np.linspace(0.0, 30.0, 30001)
+    rows = _rows(ts, np.column_stack([np.full_like(ts, 8.0), y0 - 4.0 + ts]))
+    d0 = np.array([8.0 - x0, -4.0])
+    w = np.array([-v, 1.0])
+    t_star = -float(d0 @ w) / float(w @ w)
+    expected = float(np.hypot(*(d0 + t_star * w)))
+    assert closest_to_threat(rows, 1000.0) == pytest.approx(expected, abs=1e-3)
+    # before the stamp the threat did not exist: a log that ended then never met it
+    assert closest_to_threat(rows, 1000.0 + 31.0) == math.inf
 
 
 def test_more_than_five_vehicles_is_a_usage_error() -> None:
