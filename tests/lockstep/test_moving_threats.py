@@ -54,15 +54,23 @@ def _crossing(
     return point - across * (t_meet - f.run.t_s), across
 
 
-def test_a_threat_crossing_at_1_m_s_is_kept_clear_at_every_instant() -> None:
+def _tracking_with_a_crossing_threat(
+    threat_id: str, speed_m_s: float, radius: float
+) -> tuple[LockstepFlight, MovingDisk]:
+    """The short mission tracking past 15 %, then a disk reported crossing its path at 60 % at
+    ``speed_m_s``; the flight and the disk's true motion."""
     f = lockstep_flight(mission=SHORT)
     f.fly()
     f.until(lambda: f.phase() == "track" and f.progress() > 0.15, 60.0, "tracking")
+    c0, v = _crossing(f, 0.6, speed_m_s)
+    x, y, vx, vy = float(c0[0]), float(c0[1]), float(v[0]), float(v[1])
+    f.threat(threat_id, x, y, radius, velocity_m_s=(vx, vy))
+    return f, MovingDisk.constant(threat_id, x, y, vx, vy, f.run.t_s, radius)
+
+
+def test_a_threat_crossing_at_1_m_s_is_kept_clear_at_every_instant() -> None:
     radius = 3.0
-    c0, v = _crossing(f, 0.6, 1.0)
-    f.threat("mover", float(c0[0]), float(c0[1]), radius, velocity_m_s=(float(v[0]), float(v[1])))
-    truth = MovingDisk.constant("mover", float(c0[0]), float(c0[1]), float(v[0]), float(v[1]),
-                                f.run.t_s, radius)  # fmt: skip
+    f, truth = _tracking_with_a_crossing_threat("mover", 1.0, radius)
     closest = _fly_to_completion(f, truth, 150.0)
     answers = [e.get("answer") for e in f.run.events_of("deconflict")]
     assert answers and answers[0] in ("wait", "slow", "hurry"), answers
@@ -74,14 +82,8 @@ def test_a_threat_crossing_at_1_m_s_is_kept_clear_at_every_instant() -> None:
 def test_a_slow_threat_that_no_timing_clears_is_flown_around() -> None:
     """At 0.2 m/s the disk stays on the path longer than any wait: a replan around what it
     sweeps (or a hold) is the answer, and the truth still keeps the radius."""
-    f = lockstep_flight(mission=SHORT)
-    f.fly()
-    f.until(lambda: f.phase() == "track" and f.progress() > 0.15, 60.0, "tracking")
     radius = 3.0
-    c0, v = _crossing(f, 0.6, 0.2)
-    f.threat("slow", float(c0[0]), float(c0[1]), radius, velocity_m_s=(float(v[0]), float(v[1])))
-    truth = MovingDisk.constant("slow", float(c0[0]), float(c0[1]), float(v[0]), float(v[1]),
-                                f.run.t_s, radius)  # fmt: skip
+    f, truth = _tracking_with_a_crossing_threat("slow", 0.2, radius)
     closest = _fly_to_completion(f, truth, 150.0)
     answers = [e.get("answer") for e in f.run.events_of("deconflict")]
     assert answers and answers[0] in ("replan", "hold"), answers
