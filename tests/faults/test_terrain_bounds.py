@@ -3,7 +3,8 @@ before decoding, decompression bombs, cell-size bounds, dtypes that are not heig
 hypothesis fuzz test per loader (InputError or a terrain, never another exception).
 
 The bombs go through the real CLI in a subprocess whose peak memory is read from ``wait4``'s
-own ``ru_maxrss`` (that child only) and whose time is bounded by a kill timer.
+own ``ru_maxrss`` (that child only, forked from a small parent) and whose time is bounded by a
+kill timer.
 """
 
 from __future__ import annotations
@@ -102,24 +103,44 @@ def _npy_header_only(path: Path, shape: tuple[int, ...], descr: str = "<f8") -> 
     return path
 
 
+_MEASURE = """
+import os, sys
+pid = os.fork()
+if pid == 0:
+    os.execv(sys.executable, [sys.executable, "-m", "mission_service", *sys.argv[2:]])
+_, status, usage = os.wait4(pid, 0)
+os.write(int(sys.argv[1]), str(usage.ru_maxrss).encode())
+sys.exit(os.waitstatus_to_exitcode(status) % 256)
+"""
+"""A small parent for the command: on Linux a child's ``ru_maxrss`` starts from the high-water
+mark of the address space it was spawned from (exec keeps it), and a pytest worker may have grown
+past the bound; forked from this small process, the command's own peak is what is measured."""
+
+
 def _run_cli_measured(*args: str) -> tuple[int, str, float, float]:
     """``(exit status, stderr, seconds, peak RSS in MB)`` of ``mission-service ARGS``."""
+    read_fd, write_fd = os.pipe()
     with tempfile.TemporaryFile("w+") as err:
         t0 = time.monotonic()
         proc = subprocess.Popen(
-            [sys.executable, "-m", "mission_service", *args],
+            [sys.executable, "-S", "-c", _MEASURE, str(write_fd), *args],
             stdout=subprocess.DEVNULL,
             stderr=err,
+            pass_fds=(write_fd,),
+            start_new_session=True,
         )
-        killer = threading.Timer(BOMB_SECONDS, proc.kill)
+        os.close(write_fd)
+        killer = threading.Timer(BOMB_SECONDS, os.killpg, (proc.pid, 9))
         killer.start()
-        _, status, usage = os.wait4(proc.pid, 0)
+        with os.fdopen(read_fd, "rb") as measured:
+            maxrss_kib = measured.read()
+        proc.wait()
         elapsed = time.monotonic() - t0
         killer.cancel()
-        proc.returncode = os.waitstatus_to_exitcode(status)
         err.seek(0)
         stderr = err.read()
-    return proc.returncode, stderr, elapsed, usage.ru_maxrss / 1024.0
+    rss_mb = int(maxrss_kib) / 1024.0 if maxrss_kib else float("inf")
+    return proc.returncode, stderr, elapsed, rss_mb
 
 
 def _bombs(tmp: Path) -> list[tuple[str, Path]]:
