@@ -1,7 +1,8 @@
 """Planning off the control loop: a child process that owns a :class:`RouteCache`.
 
 scipy's Dijkstra holds the GIL (a 1024 x 1024 search stalled a 5 ms loop on another thread for
-268 ms when measured), so the search and the reference build run in a spawned process. The child
+268 ms when measured), so the search and the reference build run in a child process (forked from a
+single-threaded fork server, never from the service's threads). The child
 builds the graph once; each request carries the no-fly set, the start and the reference state to
 continue from (:class:`~mission_service.core.planning.PlanRequest`).
 
@@ -23,6 +24,10 @@ from typing import Any
 from mission_service.core.planning import PlanRequest, PlanResult, RouteCache, solve_request
 from mission_service.core.route import RouteSettings
 from mission_service.core.terrain import Terrain
+
+FORKSERVER_PRELOAD = ["mission_service.planner_worker", "mission_service.core.grid_search"]
+"""Imported once by the fork server (itself started on the first worker): each worker, and each
+restart of one, is then a fork of it instead of a new interpreter importing scipy and numba."""
 
 
 class WorkerDiedError(RuntimeError):
@@ -75,7 +80,8 @@ class PlannerWorker:
         self._start()
 
     def _start(self) -> None:
-        ctx = mp.get_context("spawn")
+        ctx = mp.get_context("forkserver")
+        ctx.set_forkserver_preload(FORKSERVER_PRELOAD)
         self._conn, child = ctx.Pipe(duplex=True)
         self._proc = ctx.Process(
             target=_worker_main, args=(child, *self._args), name="mission-planner", daemon=True
