@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 
 from mission_service.core.spacetime import MovingDisk
 from tests.lockstep_stub import LockstepFlight, lockstep_flight
@@ -104,6 +105,28 @@ def test_a_threat_coming_head_on_over_the_goal_is_waited_out_in_a_hold() -> None
     closest = _fly_to_completion(f, truth, 150.0)
     answers = [e.get("answer") for e in f.run.events_of("deconflict")]
     assert "hold" in answers, answers
+    assert closest >= radius, closest
+    p = f.plant.true_position_enu_m()
+    assert math.hypot(p[0] - 25.0, p[1] - 25.0) < 0.5
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="known defect (README, Known limits): tracks are not watched during take-off; watching"
+    " it like a hover leaves in time, but the route taken up when the climb ends flies back into"
+    " the disk's path (2.3 m from its centre unwatched, 1.9 m watched)",
+)
+def test_a_threat_reaching_the_take_off_point_during_the_climb_is_left_by_a_planned_path() -> None:
+    """The disk comes along the ground toward where the vehicle climbs: the vehicle must leave
+    before the disk arrives rather than meet it inside the margin when the climb ends; the truth
+    keeps the radius and the mission completes."""
+    f = lockstep_flight(mission={"start": [8.0, 8.0], "goal": [25.0, 25.0]})
+    f.fly()
+    f.until(lambda: f.phase() == "takeoff", 30.0, "taking off")
+    radius = 3.0
+    f.threat("climb", 1.0, 8.0, radius, velocity_m_s=(1.0, 0.0))
+    truth = MovingDisk.constant("climb", 1.0, 8.0, 1.0, 0.0, f.run.t_s, radius)
+    closest = _fly_to_completion(f, truth, 150.0)
     assert closest >= radius, closest
     p = f.plant.true_position_enu_m()
     assert math.hypot(p[0] - 25.0, p[1] - 25.0) < 0.5
