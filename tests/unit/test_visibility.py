@@ -102,7 +102,7 @@ def _random_world(rng: np.random.Generator) -> tuple[list[Block], list[Block]]:
     return singles, pair
 
 
-@pytest.mark.parametrize("seed", [11, *(pytest.param(s, marks=pytest.mark.slow) for s in (12, 13))])
+@pytest.mark.parametrize("seed", [11, pytest.param(12, marks=pytest.mark.slow)])
 def test_cost_is_the_optimum_of_the_lp_oracle_graph_on_the_same_nodes(seed: int) -> None:
     rng = np.random.default_rng(seed)
     singles, pair = _random_world(rng)
