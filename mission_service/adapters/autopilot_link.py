@@ -12,15 +12,17 @@ from __future__ import annotations
 
 import threading
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 from mission_service.adapters.mavlink_link import MavlinkEndpoint
 from mission_service.types import FloatArray
+
+K = TypeVar("K", int, str)
 
 AUTOPILOT_COMPONENT = mavlink2.MAV_COMP_ID_AUTOPILOT1
 REBOOT_BACKSTEP_MS = 1000
@@ -186,7 +188,7 @@ class AutopilotLink:
                     self.target_system, AUTOPILOT_COMPONENT, name.encode(), value, param_type
                 )
             )
-            answer = self._wait_param(name, sent_at, timeout_s)
+            answer = self._wait_answer(self._params, name, sent_at, timeout_s)
             if answer is not None:
                 return answer
         return None
@@ -210,16 +212,7 @@ class AutopilotLink:
                 0,
             )
         )
-        deadline = sent_at + timeout_s
-        with self._ack_cv:
-            while True:
-                got = self._intervals.get(msg_id)
-                if got is not None and got[1] >= sent_at:
-                    return got[0]
-                remaining = deadline - self._clock()
-                if remaining <= 0:
-                    return None
-                self._ack_cv.wait(timeout=min(remaining, 0.05))
+        return self._wait_answer(self._intervals, msg_id, sent_at, timeout_s)
 
     def statustext(self, severity: int, text: str) -> None:
         """STATUSTEXT from us (ground stations show it); cut to the message's 50 characters."""
@@ -234,16 +227,20 @@ class AutopilotLink:
                     self.target_system, AUTOPILOT_COMPONENT, name.encode(), -1
                 )
             )
-            answer = self._wait_param(name, sent_at, timeout_s)
+            answer = self._wait_answer(self._params, name, sent_at, timeout_s)
             if answer is not None:
                 return answer
         return None
 
-    def _wait_param(self, name: str, sent_at: float, timeout_s: float) -> float | None:
+    def _wait_answer(
+        self, answers: Mapping[K, tuple[float, float]], key: K, sent_at: float, timeout_s: float
+    ) -> float | None:
+        """The value ``answers[key]`` received after ``sent_at`` (the receive thread fills it and
+        notifies), or None after ``timeout_s``."""
         deadline = sent_at + timeout_s
         with self._ack_cv:
             while True:
-                got = self._params.get(name)
+                got = answers.get(key)
                 if got is not None and got[1] >= sent_at:
                     return got[0]
                 remaining = deadline - self._clock()
