@@ -228,6 +228,7 @@ class DirectorCounters:
     replans_requested: int = 0
     replans_skipped: int = 0
     replans_late: int = 0
+    joins_refused: int = 0
     no_path: int = 0
     planner_failures: int = 0
     commands_accepted: int = 0

@@ -158,6 +158,10 @@ TRAJECTORY_PERIOD_S = 1.0
 HOLD_WATCH_S = 10.0
 """A hover is left when a track's disk would reach it within this."""
 JOIN_TOLERANCE = 1e-6
+JOIN_CHECK_S = 10.0
+"""A reference about to be switched in is checked this far ahead (``_fits_the_world``)."""
+GROUND_TOLERANCE_M = 0.5
+"""How far below the ground a reference may dip there before it is refused (a landing's end)."""
 """A plan whose start differs more than this (m, m/s, m/s^2) from the state flown at its switch is
 blended in, so that the reference never jumps."""
 
@@ -1250,7 +1254,7 @@ class FlightDirector:
         if o.purpose is Purpose.ROUTE and self._phase.phase is Phase.TAKEOFF:
             self._replace_route(t, res, req.version)
             return
-        self._schedule(t, res, o)
+        self._schedule(t, res, o, out)
 
     def _adopt_plan_geometry(self, xy: FloatArray, version: int) -> None:
         self._plan_version = version
@@ -1276,7 +1280,7 @@ class FlightDirector:
                 jerk_max_m_s3=0.25 * self.params.limits.jerk_max_m_s3,
             )
 
-    def _schedule(self, t: float, res: PlanResult, o: _Outstanding) -> None:
+    def _schedule(self, t: float, res: PlanResult, o: _Outstanding, out: _Outputs) -> None:
         """Fly the answer from its switch time, joined to what is flown then.
 
         A late answer (its switch time is past, or closer than ``late_ticks`` periods) is joined
@@ -1312,9 +1316,33 @@ class FlightDirector:
                 acc_max_m_s2=0.3 * lim.acc_xy_max_m_s2,
                 jerk_max_m_s3=0.3 * lim.jerk_max_m_s3,
             )
+        if not self._fits_the_world(reference, t_join):
+            # never fly it: stop where the vehicle is and ask again from there
+            self._count(joins_refused=1)
+            self._emit(out, "join_refused", t, version=req.version, reason=req.reason)
+            self._brake(t, out, reason="join_refused")
+            if self._mission is not None and self._outstanding is None:
+                self._request_in_flight(
+                    out, t, req.reason, req.threat_id, req.received_s, self._mission
+                )
+            return
         self._switch = _Switch(
             req.version, reference, t_join, req.received_s, req.threat_id, req.reason, _xy(res)
         )
+
+    def _fits_the_world(self, reference: ReferenceSource, t0_s: float) -> bool:
+        """Whether ``reference`` stays over the terrain's extent and above its ground for the
+        ``JOIN_CHECK_S`` after ``t0_s`` (sampled every control period): a plan or a join that
+        fails this is a fault upstream, and is never flown."""
+        ts = np.arange(t0_s, t0_s + JOIN_CHECK_S, self.params.period_s)
+        p = sample_many(reference, ts)[0]
+        if not np.isfinite(p).all():
+            return False
+        xmin, xmax, ymin, ymax = self.terrain.extent_m
+        x, y = p[:, 0], p[:, 1]
+        inside = (x >= xmin) & (x <= xmax) & (y >= ymin) & (y <= ymax)
+        ground = np.asarray(self.terrain.height_at(x, y), dtype=np.float64)
+        return bool(inside.all() and (p[:, 2] >= ground - GROUND_TOLERANCE_M).all())
 
     def _maybe_switch(self, t: float, out: _Outputs) -> None:
         sw = self._switch

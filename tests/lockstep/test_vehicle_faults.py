@@ -8,13 +8,15 @@ from __future__ import annotations
 
 import itertools
 import math
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 from mission_service.core.controller import ControlCommand, FlightController
-from mission_service.core.director_io import Fly, PlannerFailed, PlannerReady, Stop
+from mission_service.core.director_io import Fly, PlannerFailed, PlannerReady, Return, Stop
+from mission_service.core.planning import RouteCache
 from tests.lockstep_stub import LockstepFlight, lockstep_flight
 
 SHORT = {"start": [5.0, 5.0], "goal": [25.0, 25.0]}
@@ -203,6 +205,30 @@ def test_a_dead_planner_holds_until_it_is_back() -> None:
     f.until_event("replanned", 5.0)
     f.until_event("mission_completed", 120.0)
     _landed_at_goal(f)
+
+
+def test_a_plan_that_would_fly_underground_is_never_flown_and_is_asked_for_again() -> None:
+    """A planner answering on a terrain 30 m too low (a fault upstream): the director refuses to
+    switch the reference in, brakes and asks again; once the planner answers on the right
+    terrain the return completes. Oracle: the stub's true height above its own ground."""
+    f = _tracking()
+    good = f.planner.routes
+    low = replace(f.setup.terrain, heights_m=f.setup.terrain.heights_m - 30.0)
+    f.planner.routes = RouteCache(low, f.setup.route)
+    f.run.submit(Return(command_id=7))
+    f.until_event("join_refused", 5.0)
+    f.planner.routes = good
+    lowest = math.inf
+    while f.phase() != "land":  # until the landing at the take-off point begins
+        f.run.step()
+        p = f.plant.true_position_enu_m()
+        lowest = min(lowest, p[2] - float(f.setup.terrain.height_at(p[0], p[1])))
+        assert f.run.t_s < 150.0, "the return did not reach its landing"
+    assert lowest > 1.0, lowest
+    f.until_event("mission_completed", 30.0)
+    p = f.plant.true_position_enu_m()
+    assert math.hypot(p[0] - 5.0, p[1] - 5.0) < 0.5, p
+    assert f.counters().joins_refused >= 1
 
 
 def test_a_stop_hands_the_vehicle_to_the_autopilots_hold_and_finishes() -> None:
