@@ -8,7 +8,7 @@ only in :mod:`mission_service.adapters.frames` (the MAVLink side).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
@@ -80,17 +80,6 @@ class PlannedPath:
     length_m: float
     waypoints_m: FloatArray
     nodes: IntArray | None = None
-
-
-@dataclass(frozen=True, eq=False)
-class VehicleState:
-    """The vehicle as the service sees it, world ENU / body FLU."""
-
-    t_s: float
-    position_m: FloatArray
-    velocity_m_s: FloatArray
-    attitude_q: FloatArray = field(default_factory=lambda: np.array([1.0, 0.0, 0.0, 0.0]))
-    body_rates_rad_s: FloatArray = field(default_factory=lambda: np.zeros(3))
 
 
 @dataclass(frozen=True, eq=False)

@@ -110,12 +110,6 @@ class UdpRelay:
         return int(self._stub_sock.getsockname()[1])
 
     @property
-    def stub_addr(self) -> tuple[str, int] | None:
-        """Where the stub last sent from (a ground station may talk to it there)."""
-        with self._lock:
-            return self._stub_addr
-
-    @property
     def paused(self) -> bool:
         with self._lock:
             return self._paused

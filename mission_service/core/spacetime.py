@@ -117,11 +117,6 @@ class MovingDisk:
         out: FloatArray = self.radius_m + self.growth_m_s * np.maximum(t - self.times_s[-1], 0.0)
         return out
 
-    def zone_at(self, t_s: float) -> NoFlyZone:
-        """The disk at ``t_s`` as a static zone."""
-        c = self.centre_at(t_s)[0]
-        return NoFlyZone(float(c[0]), float(c[1]), float(self.radius_at(t_s)[0]))
-
 
 @dataclass(frozen=True)
 class Conflict:

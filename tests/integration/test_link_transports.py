@@ -29,7 +29,7 @@ SHORT = {"start": [5.0, 5.0], "goal": [15.0, 15.0], "hold_s": 0.5}
 WITHOUT_LANDED_STATE = ("--no-landed-state",)
 """These flights check the links, not the landing: the stub leaves the landed state to the
 terrain model (the director's fallback), and the landing ends by the autopilot's own land mode
-when its land detector refuses the disarm (see notes/stub-real.md)."""
+when its land detector refuses the disarm (docs/real-autopilots.md, "Landing and disarming")."""
 
 
 def fly_and_land(tmp_path: Path, url: str | None, *stub_args: str, **kwargs: Any) -> None:
