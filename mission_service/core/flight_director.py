@@ -1351,9 +1351,14 @@ class FlightDirector:
         self._switch = None
         self._reference = sw.reference
         self._adopt_plan_geometry(sw.path_xy_m, sw.version)
-        if self._phase.phase is Phase.PAUSE:
+        took_off = self._phase.phase is Phase.TAKEOFF
+        if self._phase.phase in (Phase.PAUSE, Phase.TAKEOFF):
+            # a flight plan (an escape during the climb) ends the take-off: the track is that
+            # plan, never the route taken up where the climb would have ended
             self._phase = MissionState(Phase.TRACK, t)
         self._phase = set_blocked(self._phase, False, t)
+        if took_off:
+            self._emit(out, "phase", t, phase=self._phase.log_phase)
         if sw.reason not in ("goal", "return", "resume", "mission"):
             latency_ms = (t - sw.received_s) * 1e3
             self._emit(
@@ -1482,7 +1487,7 @@ class FlightDirector:
         if phase is Phase.TRACK and not self._phase.blocked:
             if self._switch is None:
                 self._answer_conflict(t, out, tracks)
-        elif phase in (Phase.TRACK, Phase.HOLD, Phase.PAUSE, Phase.LAND):
+        elif phase in (Phase.TAKEOFF, Phase.TRACK, Phase.HOLD, Phase.PAUSE, Phase.LAND):
             self._watch_hover(t, out, tracks)
         self._checked = (self._reference, self._switch)
 
@@ -1497,8 +1502,9 @@ class FlightDirector:
             "conflict_in_s": round(conflict.t_s - t, 3),
         }
         if conflict.t_s - t <= 2.0 * self.params.period_s:
-            # in it already: no timing change from now moves what is flown now, only a way out
-            if self._outstanding is None or not self._outstanding.escape:
+            # in it already: no timing change from now moves what is flown now, only a way out;
+            # an escape being flown is that way out (asked again, it would start here as well)
+            if not self._escaping and (self._outstanding is None or not self._outstanding.escape):
                 self._evade(t, out, fields)
             return
         replans_left = self._track_replans < TRACK_REPLANS

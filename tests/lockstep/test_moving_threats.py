@@ -11,7 +11,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import pytest
 
 from mission_service.core.spacetime import MovingDisk
 from tests.lockstep_stub import LockstepFlight, lockstep_flight
@@ -110,12 +109,6 @@ def test_a_threat_coming_head_on_over_the_goal_is_waited_out_in_a_hold() -> None
     assert math.hypot(p[0] - 25.0, p[1] - 25.0) < 0.5
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="known defect (README, Known limits): tracks are not watched during take-off; watching"
-    " it like a hover leaves in time, but the route taken up when the climb ends flies back into"
-    " the disk's path (2.3 m from its centre unwatched, 1.9 m watched)",
-)
 def test_a_threat_reaching_the_take_off_point_during_the_climb_is_left_by_a_planned_path() -> None:
     """The disk comes along the ground toward where the vehicle climbs: the vehicle must leave
     before the disk arrives rather than meet it inside the margin when the climb ends; the truth
