@@ -71,22 +71,6 @@ def cross3(a: FloatArray, b: FloatArray) -> FloatArray:
     return np.array([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx])
 
 
-def quat_rotate(q: FloatArray, v: FloatArray) -> FloatArray:
-    """Body vector to world (eq. 2.1): ``q v q* = v + w t + r x t`` with ``t = 2 r x v``."""
-    w, x, y, z = (float(c) for c in q)
-    vx, vy, vz = (float(c) for c in v)
-    tx = 2.0 * (y * vz - z * vy)
-    ty = 2.0 * (z * vx - x * vz)
-    tz = 2.0 * (x * vy - y * vx)
-    return np.array(
-        [
-            vx + w * tx + (y * tz - z * ty),
-            vy + w * ty + (z * tx - x * tz),
-            vz + w * tz + (x * ty - y * tx),
-        ]
-    )
-
-
 def quat_yaw_rad(q: FloatArray) -> float:
     """Yaw (rotation about NED down) of ``q``: ``atan2(2(wz + xy), 1 - 2(y^2 + z^2))``."""
     w, x, y, z = q
@@ -110,9 +94,19 @@ class QuadState:
     on_ground: bool = False
 
 
-def _first_order(x0: FloatArray, target: FloatArray, decay: float) -> FloatArray:
-    """``x(h) = target + (x0 - target) * decay`` with ``decay = exp(-h / tau)``."""
-    return np.asarray(target + (x0 - target) * decay, dtype=np.float64)
+def quat_rotate(q: tuple[float, ...], v: tuple[float, float, float]) -> tuple[float, float, float]:
+    """Body vector to world (eq. 2.1), in Python floats: ``q v q* = v + w t + r x t`` with
+    ``t = 2 r x v``."""
+    w, x, y, z = q
+    vx, vy, vz = v
+    tx = 2.0 * (y * vz - z * vy)
+    ty = 2.0 * (z * vx - x * vz)
+    tz = 2.0 * (x * vy - y * vx)
+    return (
+        vx + w * tx + (y * tz - z * ty),
+        vy + w * ty + (z * tx - x * tz),
+        vz + w * tz + (x * ty - y * tx),
+    )
 
 
 def physics_step(
@@ -123,63 +117,70 @@ def physics_step(
     dt_s: float,
     ground_down_m: GroundFn = flat_ground,
 ) -> QuadState:
-    """One physics step of length ``dt_s`` (see the module docstring for the equations)."""
+    """One physics step of length ``dt_s`` (see the module docstring for the equations).
+
+    In Python floats, component by component: on 3-vectors that is a third of numpy's cost, and
+    the stub runs this at 500 Hz (in lock-step tests 5 times per control tick)."""
     u_cmd = min(max(float(thrust_cmd), 0.0), 1.0)
-    w_cmd = np.clip(
-        np.asarray(rates_cmd_frd_rad_s, dtype=np.float64),
-        -params.max_rate_rad_s,
-        params.max_rate_rad_s,
-    )
+    r_max = params.max_rate_rad_s
+    w_cmd = [min(max(float(c), -r_max), r_max) for c in rates_cmd_frd_rad_s]
     g = params.gravity_m_s2
+    tau_w = params.tau_rate_s
     decay_t = math.exp(-dt_s / params.tau_thrust_s)
-    decay_w = math.exp(-dt_s / params.tau_rate_s)
-    u1 = u_cmd + (state.thrust_norm - u_cmd) * decay_t
-    w0 = state.body_rates_frd_rad_s
-    w1 = _first_order(w0, w_cmd, decay_w)
-    phi = w_cmd * dt_s + (w0 - w_cmd) * params.tau_rate_s * (1.0 - decay_w)
-    q1 = quat_mul(state.attitude_q, quat_exp(phi))
+    decay_w = math.exp(-dt_s / tau_w)
+    u0 = state.thrust_norm
+    u1 = u_cmd + (u0 - u_cmd) * decay_t
+    w0 = state.body_rates_frd_rad_s.tolist()
+    w1 = [c + (a - c) * decay_w for a, c in zip(w0, w_cmd, strict=True)]
+    phi = np.array(
+        [c * dt_s + (a - c) * tau_w * (1.0 - decay_w) for a, c in zip(w0, w_cmd, strict=True)]
+    )
+    q0 = state.attitude_q
+    q1 = quat_mul(q0, quat_exp(phi))
     q1 = q1 / math.hypot(q1[0], q1[1], q1[2], q1[3])
 
     scale = -g / params.hover_thrust
-    f0 = quat_rotate(state.attitude_q, np.array([0.0, 0.0, scale * state.thrust_norm]))
-    f1 = quat_rotate(q1, np.array([0.0, 0.0, scale * u1]))
-    fm = 0.5 * (f0 + f1)
-    gravity = np.array([0.0, 0.0, g])
-    wind = np.asarray(params.wind_ned_m_s, dtype=np.float64)
+    f0 = quat_rotate(tuple(q0.tolist()), (0.0, 0.0, scale * u0))
+    f1 = quat_rotate(tuple(q1.tolist()), (0.0, 0.0, scale * u1))
     k = params.drag_1_s
-
-    def accel(f: FloatArray, v: FloatArray) -> FloatArray:
-        return np.asarray(f + gravity - k * (v - wind), dtype=np.float64)
-
-    p0 = state.position_ned_m
-    v0 = state.velocity_ned_m_s
     h = dt_s
-    k1v = accel(f0, v0)
-    k1p = v0
-    k2v = accel(fm, v0 + 0.5 * h * k1v)
-    k2p = v0 + 0.5 * h * k1v
-    k3v = accel(fm, v0 + 0.5 * h * k2v)
-    k3p = v0 + 0.5 * h * k2v
-    k4v = accel(f1, v0 + h * k3v)
-    k4p = v0 + h * k3v
-    p1 = p0 + (h / 6.0) * (k1p + 2.0 * k2p + 2.0 * k3p + k4p)
-    v1 = v0 + (h / 6.0) * (k1v + 2.0 * k2v + 2.0 * k3v + k4v)
+    p1: list[float] = []
+    v1: list[float] = []
+    for i, (p0, v0, wind) in enumerate(
+        zip(
+            state.position_ned_m.tolist(),
+            state.velocity_ned_m_s.tolist(),
+            params.wind_ned_m_s,
+            strict=True,
+        )
+    ):
+        # RK4 on p' = v, v' = f(t) + gravity - k (v - wind), f linear over the step
+        g_i = g if i == 2 else 0.0
+        fm = 0.5 * (f0[i] + f1[i])
+        k1v = f0[i] + g_i - k * (v0 - wind)
+        k2p = v0 + 0.5 * h * k1v
+        k2v = fm + g_i - k * (k2p - wind)
+        k3p = v0 + 0.5 * h * k2v
+        k3v = fm + g_i - k * (k3p - wind)
+        k4p = v0 + h * k3v
+        k4v = f1[i] + g_i - k * (k4p - wind)
+        p1.append(p0 + (h / 6.0) * (v0 + 2.0 * k2p + 2.0 * k3p + k4p))
+        v1.append(v0 + (h / 6.0) * (k1v + 2.0 * k2v + 2.0 * k3v + k4v))
 
-    ground_d = float(ground_down_m(float(p1[0]), float(p1[1])))
-    on_ground = bool(p1[2] >= ground_d)
+    ground_d = float(ground_down_m(p1[0], p1[1]))
+    on_ground = p1[2] >= ground_d
     if on_ground:
-        p1 = np.array([p1[0], p1[1], ground_d])
-        if v1[2] > 0.0:
-            v1 = np.array([v1[0], v1[1], 0.0])
+        p1[2] = ground_d
+        v1[2] = min(v1[2], 0.0)
         if -f1[2] <= g:
-            v1 = np.zeros(3)
-            w1 = np.zeros(3)
+            v1 = [0.0, 0.0, 0.0]
+            w1 = [0.0, 0.0, 0.0]
             q1 = quat_from_yaw(quat_yaw_rad(q1))
     return QuadState(
-        position_ned_m=p1,
-        velocity_ned_m_s=v1,
+        position_ned_m=np.array(p1),
+        velocity_ned_m_s=np.array(v1),
         attitude_q=q1,
-        body_rates_frd_rad_s=w1,
+        body_rates_frd_rad_s=np.array(w1),
         thrust_norm=u1,
         on_ground=on_ground,
     )

@@ -54,17 +54,28 @@ frd_to_flu = flu_to_frd
 """``(x, y, z)_FRD -> (x, -y, -z)``: the same map (it is an involution)."""
 
 
+def _sandwich_matrix(left: FloatArray, right: FloatArray) -> FloatArray:
+    """The 4 x 4 matrix of ``q -> left q right`` (linear in ``q``): its columns are the images
+    of the basis quaternions."""
+    return np.stack([quat_multiply(quat_multiply(left, e), right) for e in np.eye(4)], axis=-1)
+
+
+_TO_NED_FRD = _sandwich_matrix(Q_NED_ENU, Q_FLU_FRD)
+_TO_ENU_FLU = _sandwich_matrix(quat_conjugate(Q_NED_ENU), quat_conjugate(Q_FLU_FRD))
+
+
 def quat_enu_flu_to_ned_frd(q_enu_flu: ArrayLike) -> FloatArray:
-    """``q_NED_FRD = q_NED_ENU q_ENU_FLU q_FLU_FRD`` (``(..., 4)``, normalised first)."""
-    return quat_multiply(quat_multiply(Q_NED_ENU, quat_normalize(q_enu_flu)), Q_FLU_FRD)
+    """``q_NED_FRD = q_NED_ENU q_ENU_FLU q_FLU_FRD`` (``(..., 4)``, normalised first), applied as
+    the product's matrix (one matrix product per control tick instead of two Hamilton products)."""
+    out: FloatArray = quat_normalize(q_enu_flu) @ _TO_NED_FRD.T
+    return out
 
 
 def quat_ned_frd_to_enu_flu(q_ned_frd: ArrayLike) -> FloatArray:
-    """``q_ENU_FLU = q_NED_ENU* q_NED_FRD q_FLU_FRD*`` (``(..., 4)``, normalised first)."""
-    q_enu_ned = quat_conjugate(Q_NED_ENU)
-    return quat_multiply(
-        quat_multiply(q_enu_ned, quat_normalize(q_ned_frd)), quat_conjugate(Q_FLU_FRD)
-    )
+    """``q_ENU_FLU = q_NED_ENU* q_NED_FRD q_FLU_FRD*`` (``(..., 4)``, normalised first), applied as
+    the product's matrix."""
+    out: FloatArray = quat_normalize(q_ned_frd) @ _TO_ENU_FLU.T
+    return out
 
 
 def local_ned_to_world_enu(local_ned_m: ArrayLike, home_world_enu_m: ArrayLike) -> FloatArray:

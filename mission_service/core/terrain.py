@@ -12,6 +12,7 @@ the floor a vehicle flying over and between them must stay above.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field, fields
 
@@ -128,6 +129,10 @@ class Terrain:
         ``H(x, y) = (1-u)(1-v) h00 + u(1-v) h10 + (1-u) v h01 + u v h11`` with ``u, v`` the
         fractional cell coordinates of the point.
         """
+        if isinstance(x_m, float | int) and isinstance(y_m, float | int):
+            x, y = float(x_m), float(y_m)
+            if math.isfinite(x) and math.isfinite(y):  # one point (the control loop's): scalars
+                return np.asarray(self._height_one(x, y))
         fx = np.clip((np.asarray(x_m, dtype=np.float64) - self.origin_x_m) / self.dx_m, 0, None)
         fy = np.clip((np.asarray(y_m, dtype=np.float64) - self.origin_y_m) / self.dy_m, 0, None)
         fx = np.minimum(fx, self.nx - 1)
@@ -143,6 +148,19 @@ class Terrain:
         h11 = h[iy0 + 1, ix0 + 1]
         out = (1 - u) * (1 - v) * h00 + u * (1 - v) * h10 + (1 - u) * v * h01 + u * v * h11
         return np.asarray(out, dtype=np.float64)
+
+    def _height_one(self, x: float, y: float) -> float:
+        """:meth:`height_at` of one finite point, in Python floats (a tenth of the array path's
+        cost)."""
+        nx, ny = self.nx, self.ny
+        fx = min(max((x - self.origin_x_m) / self.dx_m, 0.0), nx - 1.0)
+        fy = min(max((y - self.origin_y_m) / self.dy_m, 0.0), ny - 1.0)
+        ix0, iy0 = min(int(fx), nx - 2), min(int(fy), ny - 2)
+        u, v = fx - ix0, fy - iy0
+        h = self._filled_m
+        h00, h10 = float(h[iy0, ix0]), float(h[iy0, ix0 + 1])
+        h01, h11 = float(h[iy0 + 1, ix0]), float(h[iy0 + 1, ix0 + 1])
+        return (1 - u) * (1 - v) * h00 + u * (1 - v) * h10 + (1 - u) * v * h01 + u * v * h11
 
     def max_height_within(self, x_m: ArrayLike, y_m: ArrayLike, radius_m: float) -> FloatArray:
         """Exact max of the bilinear height over the squares ``|x' - x| <= r, |y' - y| <= r``.

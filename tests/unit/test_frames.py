@@ -87,6 +87,14 @@ def test_attitude_rotates_the_same_physical_vector_in_both_frame_pairs() -> None
     np.testing.assert_allclose(frames.quat_ned_frd_to_enu_flu(q_ned_frd), q_enu_flu, atol=1e-12)
     q_back = frames.quat_enu_flu_to_ned_frd(frames.quat_ned_frd_to_enu_flu(q_ned_frd))
     np.testing.assert_allclose(q_back, q_ned_frd, atol=1e-12)
+    for q, v in zip(q_enu_flu[:20], v_flu[:20], strict=True):  # one attitude, as the loop has
+        q_one = frames.quat_enu_flu_to_ned_frd(q)
+        np.testing.assert_allclose(
+            _scipy(q_one).apply(frames.flu_to_frd(v)),
+            frames.enu_to_ned(_scipy(q).apply(v)),
+            atol=1e-12,
+        )
+        np.testing.assert_allclose(frames.quat_ned_frd_to_enu_flu(q_one), q, atol=1e-12)
 
 
 @pytest.mark.parametrize(

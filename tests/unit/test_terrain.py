@@ -290,6 +290,12 @@ def test_height_at_matches_scipy(seed: int) -> None:
     px = rng.uniform(0, xs[-1], size=500)
     py = rng.uniform(0, ys[-1], size=500)
     np.testing.assert_allclose(terrain.height_at(px, py), oracle(np.c_[py, px]), atol=1e-9)
+    # one point at a time (the control loop's scalar path), some beyond the edges: clamped
+    qx = rng.uniform(-2.0, xs[-1] + 2.0, size=60)
+    qy = rng.uniform(-2.0, ys[-1] + 2.0, size=60)
+    one = [float(terrain.height_at(x, y)) for x, y in zip(qx, qy, strict=True)]
+    clamped = np.c_[np.clip(qy, 0, ys[-1]), np.clip(qx, 0, xs[-1])]
+    np.testing.assert_allclose(one, oracle(clamped), atol=1e-9)
 
 
 def test_no_data_cells_take_the_highest_height() -> None:
