@@ -41,7 +41,14 @@ from types import FrameType
 import numpy as np
 
 from sitl_stub.autopilot import Autopilot, AutopilotConfig, Flavour
-from sitl_stub.dynamics import GroundFn, QuadState, Simulator, flat_ground, quat_from_yaw
+from sitl_stub.dynamics import (
+    DEFAULT_RATE_HZ,
+    GroundFn,
+    QuadState,
+    Simulator,
+    flat_ground,
+    quat_from_yaw,
+)
 from sitl_stub.errors import StubInputError
 from sitl_stub.geodesy import GlobalOrigin
 from sitl_stub.link import SitlLink
@@ -152,7 +159,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--origin", metavar="LAT,LON,ALT_AMSL", help="the origin on WGS84 (degrees, metres AMSL)"
     )
-    p.add_argument("--rate-hz", type=float, default=500.0, help="physics rate (>= 250)")
+    p.add_argument(
+        "--rate-hz", type=float, default=DEFAULT_RATE_HZ, help="physics rate (>= 250, default 250)"
+    )
     p.add_argument("--speed", type=float, default=1.0, help="sim time per wall second")
     p.add_argument("--lockstep", action="store_true", help="advance only on SET_ATTITUDE_TARGET")
     p.add_argument("--lockstep-rate-hz", type=float, default=50.0, help="sim advance per setpoint")

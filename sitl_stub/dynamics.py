@@ -32,8 +32,9 @@ FloatArray = NDArray[np.float64]
 GroundFn = Callable[[float, float], float]
 """``ground_down_m(north_m, east_m) -> down_m`` of the ground under a local point."""
 
-DEFAULT_RATE_HZ = 500.0
-"""Default physics rate."""
+DEFAULT_RATE_HZ = 250.0
+"""Default physics rate: a 4 ms step, as PX4's Gazebo worlds (``max_step_size`` 0.004); the
+actuators and the attitude are integrated exactly, the translation by RK4."""
 
 
 def flat_ground(north_m: float, east_m: float) -> float:
@@ -120,7 +121,7 @@ def physics_step(
     """One physics step of length ``dt_s`` (see the module docstring for the equations).
 
     In Python floats, component by component: on 3-vectors that is a third of numpy's cost, and
-    the stub runs this at 500 Hz (in lock-step tests 5 times per control tick)."""
+    the stub runs this at 250 Hz, 5 times per 50 Hz control tick)."""
     u_cmd = min(max(float(thrust_cmd), 0.0), 1.0)
     r_max = params.max_rate_rad_s
     w_cmd = [min(max(float(c), -r_max), r_max) for c in rates_cmd_frd_rad_s]
@@ -189,7 +190,7 @@ def physics_step(
 class Simulator:
     """The physics with its clock, ground and seeded sensor noise (in-process API).
 
-    ``Simulator(params, state=..., ground_down_m=..., rate_hz=500, seed=0)``; ``step(u, rates,
+    ``Simulator(params, state=..., ground_down_m=..., rate_hz=250, seed=0)``; ``step(u, rates,
     dt)`` holds the thrust ``u`` in [0, 1] and the FRD body-rate setpoints (rad/s) for ``dt``
     seconds of sim time, split into equal physics steps no longer than ``1 / rate_hz``, and
     returns the true state; ``measured()`` is the state as the autopilot reports it (position

@@ -33,9 +33,6 @@ from mission_service.service import MissionService
 from sitl_stub.relay import UdpRelay
 
 MISSION_TIMEOUT_S = 180.0
-STUB_TEST_ARGS = ("--rate-hz", "250")
-"""The stub's physics at its lowest rate in the real-time tests (RK4 with exact attitude steps,
-as in lock-step): half the CPU of 500 Hz on a 2-core machine running several flights."""
 
 
 def flight_config(
@@ -173,7 +170,7 @@ def flight(
     args = stub_command(
         cfg,
         relay.port if relay else cfg_port(cfg),
-        (*STUB_TEST_ARGS, *stub_args),
+        stub_args,
         stub_module,
         setup=setup,
     )

@@ -68,8 +68,6 @@ from sitl_stub.params import VehicleParams
 
 TELEMETRY_RATE_HZ = 50.0
 """What the service asks for with MAV_CMD_SET_MESSAGE_INTERVAL."""
-PHYSICS_RATE_HZ = 250.0
-"""The stub's lowest physics rate (RK4 with exact attitude steps; 500 Hz in ``sitl-stub``)."""
 
 
 class StubPlant:
@@ -127,9 +125,7 @@ class StubPlant:
         self.t_s = 0.0
 
     def _boot(self, state: QuadState) -> None:
-        self.sim = Simulator(
-            self.params, state=state, ground_down_m=self._ground_down_m, rate_hz=PHYSICS_RATE_HZ
-        )
+        self.sim = Simulator(self.params, state=state, ground_down_m=self._ground_down_m)
         self.autopilot = Autopilot(self._config, self.params)
         streams = dict(DEFAULT_STREAMS_S)
         if not self.landed_state:

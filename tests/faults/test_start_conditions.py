@@ -18,7 +18,7 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
 from mission_service.demo import free_port, stop_process
-from tests.flight_harness import STUB_TEST_ARGS, cfg_port, flight, flight_config, stub_command
+from tests.flight_harness import cfg_port, flight, flight_config, stub_command
 
 pytestmark = pytest.mark.slow
 SHORT = {"start": [5.0, 5.0], "goal": [18.0, 18.0], "hold_s": 0.5}
@@ -76,7 +76,7 @@ def test_a_flavour_that_contradicts_the_heartbeat_exits_2_before_any_command(
     stub_log, state_log = tmp_path / "stub.csv", tmp_path / "state.jsonl"
     args = ("--autopilot", "ardupilot", "--log", str(stub_log), "--state-log", str(state_log))
     stub = subprocess.Popen(
-        stub_command(cfg, cfg_port(cfg), (*STUB_TEST_ARGS, *args), "sitl_stub"),
+        stub_command(cfg, cfg_port(cfg), args, "sitl_stub"),
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
     )
@@ -111,7 +111,7 @@ def test_a_signal_mid_flight_holds_flushes_and_exits_0(tmp_path: Path, signum: i
     )
     stub_log = tmp_path / "stub.csv"
     stub = subprocess.Popen(
-        stub_command(cfg, cfg_port(cfg), (*STUB_TEST_ARGS, "--log", str(stub_log)), "sitl_stub"),
+        stub_command(cfg, cfg_port(cfg), ("--log", str(stub_log)), "sitl_stub"),
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
     )
@@ -162,7 +162,7 @@ def test_an_output_folder_that_cannot_be_written_exits_2_before_arming(tmp_path:
     blocker.write_text("not a folder\n")
     stub_log = tmp_path / "stub.csv"
     stub = subprocess.Popen(
-        stub_command(cfg, cfg_port(cfg), (*STUB_TEST_ARGS, "--log", str(stub_log)), "sitl_stub"),
+        stub_command(cfg, cfg_port(cfg), ("--log", str(stub_log)), "sitl_stub"),
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
     )

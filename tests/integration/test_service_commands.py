@@ -21,7 +21,6 @@ import pytest
 from mission_service.adapters.flight_log import read_flight_log
 from mission_service.demo import free_port, stop_process
 from tests.flight_harness import (
-    STUB_TEST_ARGS,
     Flight,
     cfg_port,
     flight,
@@ -139,7 +138,7 @@ def test_a_restart_against_an_airborne_vehicle(tmp_path: Path) -> None:
     takeover.write_text(base + "take_over_airborne = true\n" + zenoh_section)
     stub_log = tmp_path / "stub.csv"
     stub = subprocess.Popen(
-        stub_command(cfg, cfg_port(cfg), (*STUB_TEST_ARGS, "--log", str(stub_log)), "sitl_stub"),
+        stub_command(cfg, cfg_port(cfg), ("--log", str(stub_log)), "sitl_stub"),
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
     )
