@@ -10,6 +10,8 @@ threats whatever N, a :class:`Prober` (a thread on the demo's session) PUTs a st
 ``--probe-period-s``, ``--probe-radius-m``, with a TTL of half the period.
 
 Per vehicle, from its ``summary.json``: ``loop.step_us`` (the director's step: median, p99),
+``loop.step_cpu_us`` (the CPU time the control thread spent in that step: the step's own cost,
+without the waits for a core that 2N real-time processes on a small machine add),
 ``loop.jitter_us.p99`` (lateness of a tick past its deadline), ``replans[].latency_ms`` (report
 received -> first setpoint on the new plan; threat and deconflict replans). A
 :class:`~_common.SleepProbe` (a process that only sleeps to 50 Hz deadlines) runs beside each size:
@@ -129,6 +131,10 @@ def vehicle_result(folder: Path, vid: str, priority: int) -> dict[str, Any]:
         "ticks": loop["ticks"],
         "overruns": loop["overruns"],
         "step_ms": {"median": loop["step_us"]["median"] / 1e3, "p99": loop["step_us"]["p99"] / 1e3},
+        "step_cpu_ms": {
+            "median": loop["step_cpu_us"]["median"] / 1e3,
+            "p99": loop["step_cpu_us"]["p99"] / 1e3,
+        },
         "jitter_p99_ms": loop["jitter_us"]["p99"] / 1e3,
         "latency_ms_samples": latencies,
     }
@@ -175,6 +181,7 @@ def _row(size: dict[str, Any], v: dict[str, Any]) -> dict[str, object]:
         "done": v["completed"],
         "step_med_ms": v.get("step_ms", {}).get("median", math.nan),
         "step_p99_ms": v.get("step_ms", {}).get("p99", math.nan),
+        "cpu_med_ms": v.get("step_cpu_ms", {}).get("median", math.nan),
         "jitter_p99_ms": v.get("jitter_p99_ms", math.nan),
         "sleep_p99_ms": (probe.get("p99_us") or math.nan) / 1e3,
         "replans": len(v.get("latency_ms_samples", [])),
@@ -189,17 +196,25 @@ def goals(sizes: list[dict[str, Any]]) -> dict[str, Any]:
     if alone is None:
         return {}
     base_step = _median_of(alone["vehicles"], "step_ms", "median")
+    base_cpu = _median_of(alone["vehicles"], "step_cpu_ms", "median")
     base_lat = _median_of(alone["vehicles"], "latency_ms", "median_ms")
-    out: dict[str, Any] = {"alone_step_med_ms": base_step, "alone_lat_med_ms": base_lat}
+    out: dict[str, Any] = {
+        "alone_step_med_ms": base_step,
+        "alone_step_cpu_med_ms": base_cpu,
+        "alone_lat_med_ms": base_lat,
+    }
     for s in sizes:
         if s["n"] == 1:
             continue
         steps = [v["step_ms"]["median"] for v in s["vehicles"] if "step_ms" in v]
+        cpus = [v["step_cpu_ms"]["median"] for v in s["vehicles"] if "step_cpu_ms" in v]
         lats = [v["latency_ms"]["median_ms"] for v in s["vehicles"] if "latency_ms" in v]
         step_ratio = max(steps) / base_step if steps else math.nan
+        cpu_ratio = max(cpus) / base_cpu if cpus else math.nan
         lat_ratio = max(lats) / base_lat if lats else math.nan
         out[f"n{s['n']}"] = {
             "worst_step_over_alone": step_ratio,
+            "worst_step_cpu_over_alone": cpu_ratio,
             "worst_latency_over_alone": lat_ratio,
             "all_completed": all(v["completed"] for v in s["vehicles"]),
             "met": bool(step_ratio <= 2.0 and lat_ratio <= 2.0),
@@ -230,7 +245,8 @@ def main(argv: list[str] | None = None) -> int:
     for key, g in result.items():
         if isinstance(g, dict):
             print(
-                f"{key}: worst step {g['worst_step_over_alone']:.2f}x alone, worst replan latency "
+                f"{key}: worst step {g['worst_step_over_alone']:.2f}x alone (its CPU time "
+                f"{g['worst_step_cpu_over_alone']:.2f}x), worst replan latency "
                 f"{g['worst_latency_over_alone']:.2f}x alone, all completed {g['all_completed']}, "
                 f"goal (<= 2x) {'met' if g['met'] else 'MISSED'}"
             )

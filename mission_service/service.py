@@ -154,6 +154,10 @@ GIL_SWITCH_INTERVAL_S = 0.0005
 class LoopStats:
     """Loop timing: periods, lateness past the deadline, step times (microseconds), and counts.
 
+    ``step_us`` is the director's step in wall time, ``step_cpu_us`` the CPU time the control
+    thread spent in it (``time.thread_time``): the step's own cost, without the time the thread
+    waited for a core on a machine that runs more processes than it has cores.
+
     ``overruns``: ticks that started more than one period after their deadline (the step before
     overran, or the thread was not scheduled; the schedule re-bases instead of bursting).
     ``errors``: ticks whose step raised (nothing was sent then).
@@ -162,6 +166,7 @@ class LoopStats:
     periods_us: deque[float] = field(default_factory=lambda: deque(maxlen=20000))
     late_us: deque[float] = field(default_factory=lambda: deque(maxlen=20000))
     step_us: deque[float] = field(default_factory=lambda: deque(maxlen=20000))
+    step_cpu_us: deque[float] = field(default_factory=lambda: deque(maxlen=20000))
     overruns: int = 0
     errors: int = 0
     ticks: int = 0
@@ -178,11 +183,13 @@ class LoopStats:
             return float(median), float(p99), float(a.max())
 
         period, late, step = pct(self.periods_us), pct(self.late_us), pct(self.step_us)
+        cpu = pct(self.step_cpu_us)
         return {
             "ticks": self.ticks,
             "period_us": {"median": period[0], "p99": period[1]},
             "jitter_us": {"p99": late[1], "max": late[2]},
             "step_us": {"median": step[0], "p99": step[1]},
+            "step_cpu_us": {"median": cpu[0], "p99": cpu[1]},
             "overruns": self.overruns,
             "errors": self.errors,
         }
@@ -284,10 +291,11 @@ class ControlLoop:
                 commands.append(self.commands.get_nowait())
             except queue.Empty:
                 break
-        tic = time.perf_counter()
+        tic, tic_cpu = time.perf_counter(), time.thread_time()
         result = self.director.step(tick, commands)
         step_us = (time.perf_counter() - tic) * 1e6
         self.stats.step_us.append(step_us)
+        self.stats.step_cpu_us.append((time.thread_time() - tic_cpu) * 1e6)
         sp = result.setpoint
         if sp is not None:
             attitude = tick.vehicle.attitude_q if tick.vehicle is not None else None

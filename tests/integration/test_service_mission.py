@@ -192,3 +192,6 @@ def test_status_and_state_are_published(tmp_path: Path) -> None:
         assert key in last
     assert status["mission"]["id"] == "startup" and status["mission"]["state"] == "track"
     assert status["mission"]["remaining_m"] > 0.0
+    # the step's CPU time (one thread) is never more than its wall time, and it is measured
+    loop = status["loop"]
+    assert 0.0 < loop["step_cpu_us"]["median"] <= loop["step_us"]["median"]
