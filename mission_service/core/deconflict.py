@@ -43,8 +43,8 @@ from mission_service.core.spacetime import (
     Retimed,
     TimeWarp,
     chord_error_m,
+    clearance,
     first_conflict,
-    is_clear,
     swept_zones,
 )
 from mission_service.types import FloatArray, NoFlyZone
@@ -171,7 +171,11 @@ def best_timing(
     max_delay_s: float = math.inf,
 ) -> Timing | None:
     """The timing change with the smallest ``|delay_s|`` (at most ``max_delay_s``) that clears
-    every track within the retime limits (module docstring), or None."""
+    every track within the retime limits (module docstring), or None.
+
+    Every candidate is checked at once (one array per track), on the same times every
+    ``CHECK_DT_S`` up to the latest arrival; each candidate until the end of the interval in
+    which it arrives, as :func:`check` checks a reference until its end."""
     top = min(reference.t_end_s, t_s + max(FACTORS) * HORIZON_S)
     grid = np.arange(t_s, max(top, t_s + BASE_DT_S) + BASE_DT_S, BASE_DT_S)
     p, v, _, _ = sample_many(reference, grid)
@@ -183,21 +187,32 @@ def best_timing(
         )
         candidates.extend(TimeWarp(t_s, ramp, factor, hold) for hold in HOLDS_S)
     candidates.sort(key=lambda w: (abs(w.delay_s), w.factor > 1.0))
+    candidates = [w for w in candidates if abs(w.delay_s) <= max_delay_s]
+    if not candidates:
+        return None
+    # sigma(t) >= t - delay, so every candidate has arrived by the reference's end + its delay
+    latest = reference.t_end_s + max(0.0, max(w.delay_s for w in candidates))
+    ts = _times(t_s, latest)
+    sigma = np.stack([w.evaluate(ts)[0] for w in candidates])
+    xy = np.stack([np.interp(sigma, grid, p[:, i]) for i in range(2)], axis=-1)
+    # a row counts until the candidate arrives: to the end of the interval it arrives in
+    arrived = sigma >= reference.t_end_s
+    arrival_s = np.where(arrived.any(axis=1), ts[np.argmax(arrived, axis=1)], np.inf)
+    open_ = np.ones(len(candidates), dtype=bool)
     # the track in conflict first: most candidates that fail, fail against it
-    ordered = sorted(tracks, key=lambda track: track.id != conflict.track_id)
-    for warp in candidates:
-        if abs(warp.delay_s) > max_delay_s:
-            break
-        t_end = warp.inverse(reference.t_end_s)
-        ts = _times(t_s, t_end)
-        sigma = warp.evaluate(ts)[0]
-        xy = np.column_stack([np.interp(sigma, grid, p[:, i]) for i in range(2)])
-        if not is_clear(ts, xy, ordered, limits.margin_m):
-            continue
-        retimed = Retimed(reference, warp)
+    for track in sorted(tracks, key=lambda track: track.id != conflict.track_id):
+        rows = np.flatnonzero(open_)
+        if rows.size == 0:
+            return None
+        value, at_s = clearance(ts, xy[rows], track)
+        close = (value < limits.margin_m) & (at_s <= arrival_s[rows, None])
+        open_[rows] = ~close.any(axis=1)
+    for k in np.flatnonzero(open_):
+        retimed = Retimed(reference, candidates[k])
         if not _within_limits(retimed, t_s, limits):
             continue
-        answer = "wait" if warp.factor == 0.0 else "slow" if warp.factor < 1.0 else "hurry"
+        w = candidates[k]
+        answer = "wait" if w.factor == 0.0 else "slow" if w.factor < 1.0 else "hurry"
         return Timing(retimed, answer, conflict)
     return None
 

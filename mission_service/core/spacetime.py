@@ -136,11 +136,11 @@ def chord_error_m(acc_max_m_s2: float, dt_s: float) -> float:
 
 def _segment_minimum(d0: FloatArray, e: FloatArray, k: FloatArray) -> tuple[FloatArray, FloatArray]:
     """Minimum of ``|d0 + u e| - k u`` over ``u in [0, 1]`` per row (module docstring); returns
-    (value, u)."""
-    ee = np.einsum("ij,ij->i", e, e)
+    (value, u). ``d0``, ``e``: ``(..., M, 2)``; ``k``: ``(M,)``."""
+    ee = np.einsum("...j,...j->...", e, e)
     safe = np.maximum(ee, 1e-300)
-    u_star = -np.einsum("ij,ij->i", d0, e) / safe
-    m = np.linalg.norm(d0 + u_star[:, None] * e, axis=1)
+    u_star = -np.einsum("...j,...j->...", d0, e) / safe
+    m = np.linalg.norm(d0 + u_star[..., None] * e, axis=-1)
     norm_e = np.sqrt(ee)
     fast = norm_e > k
     shift = np.where(
@@ -148,7 +148,7 @@ def _segment_minimum(d0: FloatArray, e: FloatArray, k: FloatArray) -> tuple[Floa
     )
     u = np.where(fast, np.clip(u_star + shift, 0.0, 1.0), 1.0)
     u = np.where(ee > 0.0, u, np.where(k > 0.0, 1.0, 0.0))
-    value = np.linalg.norm(d0 + u[:, None] * e, axis=1) - k * u
+    value = np.linalg.norm(d0 + u[..., None] * e, axis=-1) - k * u
     return value, u
 
 
@@ -156,19 +156,26 @@ def clearance(
     times_s: FloatArray, xy_m: FloatArray, track: MovingDisk
 ) -> tuple[FloatArray, FloatArray]:
     """Exact minimum of ``|r(t) - c(t)| - R(t)`` over each interval of the piecewise-linear
-    ``r`` through ``(times_s, xy_m)`` (``(N,)``, ``(N, 2)``), the track's knots merged in.
+    ``r`` through ``(times_s, xy_m)`` (``(N,)``, ``(..., N, 2)``: several references on the same
+    times at once), the track's knots merged in.
 
-    Returns ``(minimum (M,), at_s (M,))`` over the merged intervals (M >= N - 1), in time order.
+    Returns ``(minimum (..., M), at_s (..., M))`` over the merged intervals (M >= N - 1), in time
+    order.
     """
     t = np.asarray(times_s, dtype=np.float64)
     inner = track.times_s[(track.times_s > t[0]) & (track.times_s < t[-1])]  # growth from t_K
-    merged = np.union1d(t, inner)
-    r = np.column_stack([np.interp(merged, t, xy_m[:, i]) for i in range(2)])
+    if inner.size:
+        merged = np.union1d(t, inner)
+        lo = np.clip(np.searchsorted(t, merged, side="right") - 1, 0, t.size - 2)
+        w = ((merged - t[lo]) / (t[lo + 1] - t[lo]))[:, None]
+        r = xy_m[..., lo, :] * (1.0 - w) + xy_m[..., lo + 1, :] * w
+    else:
+        merged, r = t, xy_m
     d = r - track.centre_at(merged)
     radius = track.radius_at(merged)
     h = np.diff(merged)
     grow = radius[1:] - radius[:-1]
-    value, u = _segment_minimum(d[:-1], d[1:] - d[:-1], grow)
+    value, u = _segment_minimum(d[..., :-1, :], d[..., 1:, :] - d[..., :-1, :], grow)
     return value - radius[:-1], merged[:-1] + u * h
 
 
@@ -189,20 +196,6 @@ def first_conflict(
         if bad.size and (best is None or at[bad[0]] < best.t_s):
             best = Conflict(track.id, float(at[bad[0]]), float(value[bad[0]]))
     return best
-
-
-def is_clear(
-    times_s: FloatArray,
-    xy_m: FloatArray,
-    tracks: Sequence[MovingDisk],
-    margin_m: float,
-) -> bool:
-    """Whether the reference through ``(times_s, xy_m)`` keeps ``margin_m`` from every track's
-    disk: :func:`first_conflict` is None, but it stops at the first track that conflicts (put the
-    likeliest first)."""
-    return times_s.size < 2 or all(
-        bool(np.all(clearance(times_s, xy_m, track)[0] >= margin_m)) for track in tracks
-    )
 
 
 def swept_zones(

@@ -20,7 +20,6 @@ from mission_service.core.spacetime import (
     TimeWarp,
     clearance,
     first_conflict,
-    is_clear,
     swept_zones,
 )
 
@@ -88,22 +87,22 @@ def test_piecewise_tracks_and_growth_match_dense_sampling(seed: int) -> None:
     assert value.min() >= dense - 60.0 * step
 
 
-def test_is_clear_agrees_with_dense_sampling_whatever_the_track_order() -> None:
-    # vehicle east at 2 m/s along y = 0; one track crosses its path at t = 10 s (x = 20), the
-    # other stays 10 m north of it all along
-    times = np.linspace(0.0, 20.0, 201)
-    xy = np.column_stack([2.0 * times, np.zeros_like(times)])
-    crossing = MovingDisk.constant("cross", 20.0, -10.0, 0.0, 1.0, 0.0, 2.0)
-    beside = MovingDisk.constant("beside", 0.0, 10.0, 2.0, 0.0, 0.0, 2.0)
-    dense_t = np.linspace(0.0, 20.0, 20001)
-    dense_xy = np.column_stack([2.0 * dense_t, np.zeros_like(dense_t)])
-    for margin in (0.5, 9.0):
-        for tracks in ([crossing, beside], [beside, crossing], [beside]):
-            sampled = min(
-                float((np.hypot(*(dense_xy - tr.centre_at(dense_t)).T) - tr.radius_m).min())
-                for tr in tracks
-            )
-            assert is_clear(times, xy, tracks, margin) is (sampled >= margin), (margin, tracks)
+@pytest.mark.parametrize("seed", range(3))
+def test_several_references_on_the_same_times_match_dense_sampling_each(seed: int) -> None:
+    """The batch form (timing candidates): rows ``(K, N, 2)`` on one time grid, a track with
+    inner knots (so the intervals are split), each row against its own dense oracle."""
+    rng = np.random.default_rng(100 + seed)
+    times = np.sort(rng.uniform(0.0, 30.0, 40))
+    rows = np.cumsum(rng.normal(0.0, 2.0, (4, 40, 2)), axis=1)
+    knots = np.sort(rng.uniform(2.0, 28.0, 6))
+    track = MovingDisk("peer", knots, np.cumsum(rng.normal(0.0, 3.0, (6, 2)), axis=0), 2.0)
+    value, at = clearance(times, rows, track)
+    assert value.shape == at.shape and value.shape[0] == 4
+    for k in range(4):
+        dense, _, step = _dense_clearance(times, rows[k], track)
+        assert value[k].min() <= dense + 1e-9
+        assert value[k].min() >= dense - 60.0 * step
+        assert bool(np.all(np.diff(at[k]) >= -1e-12))  # in time order
 
 
 def test_swept_zones_cover_the_capsule() -> None:
