@@ -364,7 +364,7 @@ class FlightDirector:
         the floor's slack)."""
         self._pause_reason = ""
         self._paused_from = Phase.TRACK
-        self._recent_work_s: deque[float] = deque(maxlen=LEAD_WINDOW)
+        self._round_trips_s: deque[float] = deque(maxlen=LEAD_WINDOW)
         self._lead_s = 0.05
         self._planner_down = False
         # telemetry
@@ -1078,7 +1078,7 @@ class FlightDirector:
         timeout = max(
             self.params.plan_timeout_s,
             self.params.plan_timeout_factor
-            * (np.median(self._recent_work_s) if self._recent_work_s else 0.0),
+            * (np.median(self._round_trips_s) if self._round_trips_s else 0.0),
         )
         if not self._planner_down and t - o.requested_s > timeout:
             self._emit(
@@ -1102,11 +1102,16 @@ class FlightDirector:
         self._outstanding = None
         self._switch = None
 
-    def _update_lead(self, work_s: float) -> None:
-        """Lead = median of the recent plan + build times + a margin: a late answer only costs
-        ``late_ticks`` (it is blended in), so the median, not the worst case, is the right bet."""
-        self._recent_work_s.append(work_s)
-        self._lead_s = float(np.median(self._recent_work_s)) + self.params.lead_margin_s
+    def _update_lead(self, round_trip_s: float) -> None:
+        """Lead = median of the recent round trips (asked at one tick, answered at a later one:
+        the plan, the build and every hand-over on the way) + one period + a margin, so that a
+        typical answer is here the tick before its switch and is flown from its own start. A
+        late one only costs ``late_ticks`` (it is blended in), so the median, not the worst
+        case, is the right bet."""
+        self._round_trips_s.append(round_trip_s)
+        self._lead_s = (
+            float(np.median(self._round_trips_s)) + self.params.period_s + self.params.lead_margin_s
+        )
 
     def _state_at(self, t_s: float) -> tuple[FloatArray, FloatArray, FloatArray]:
         """(p, v, a) of what will be flown at ``t_s`` (a scheduled switch included)."""
@@ -1161,6 +1166,7 @@ class FlightDirector:
             alpha=mission.alpha,
             speed_m_s=mission.speed_m_s,
             goal_to_nearest_valid=escape,
+            requested_s=t,
         )
         self._outstanding = _Outstanding(req, purpose, t, pending, escape)
         if not self._planner_down:
@@ -1198,8 +1204,8 @@ class FlightDirector:
 
     def _on_answer(self, res: PlanResult, t: float, out: _Outputs) -> None:
         req = res.request
-        if req.version > 0:
-            self._update_lead((res.plan_ms + res.build_ms) / 1e3)
+        if req.version > 0 and math.isfinite(req.requested_s):
+            self._update_lead(t - req.requested_s)
         o = self._outstanding
         if o is None or req.version != o.request.version:
             return  # superseded or cancelled
@@ -1283,11 +1289,10 @@ class FlightDirector:
     def _schedule(self, t: float, res: PlanResult, o: _Outstanding, out: _Outputs) -> None:
         """Fly the answer from its switch time, joined to what is flown then.
 
-        A late answer (its switch time is past, or closer than ``late_ticks`` periods) is joined
-        ``late_ticks`` periods ahead, either at its own time or shifted to start then (whichever
-        starts nearer the state flown at the join: the shift wins when the vehicle waited at rest
-        for it); any remaining difference is blended out (no second plan), so the reference never
-        jumps.
+        A late answer (its switch time reached or past) is joined ``late_ticks`` periods ahead,
+        either at its own time or shifted to start then (whichever starts nearer the state flown
+        at the join: the shift wins when the vehicle waited at rest for it); any remaining
+        difference is blended out (no second plan), so the reference never jumps.
         """
         assert res.trajectory is not None and res.path is not None
         req = res.request
@@ -1296,7 +1301,7 @@ class FlightDirector:
             base = Shifted(res.trajectory, self._route_offset_s)
         t_join = req.t_switch_s
         margin = self.params.late_ticks * self.params.period_s
-        late = o.purpose is Purpose.ROUTE or t > t_join - margin
+        late = o.purpose is Purpose.ROUTE or t >= t_join
         candidates = [base]
         if late:
             self._count(replans_late=1)

@@ -11,6 +11,7 @@ blends from it).
 
 from __future__ import annotations
 
+import math
 from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, replace
@@ -36,7 +37,8 @@ class PlanRequest:
     ``initial``: the reference state (p, v, a) at ``t_switch_s`` to continue from (None: from rest,
     the reference starting at ``t_switch_s``). ``goal_to_nearest_valid``: the goal snaps to the
     nearest node outside every zone (an escape from a zone over the vehicle). ``received_s``: when
-    the cause (a threat report, a command) arrived, for the latency.
+    the cause (a threat report, a command) arrived, for the latency. ``requested_s``: when it
+    was asked (the director's clock), for the round trip the next switches are scheduled by.
     """
 
     version: int
@@ -51,6 +53,7 @@ class PlanRequest:
     alpha: float
     speed_m_s: float
     goal_to_nearest_valid: bool = False
+    requested_s: float = math.nan
 
 
 @dataclass(frozen=True, eq=False)
