@@ -1069,7 +1069,12 @@ class FlightDirector:
                 None,
             )
             self._outstanding = replace(o, pending=None)
-            if o.purpose is Purpose.GROUND or self._mission is None:
+            if (
+                o.purpose is Purpose.GROUND
+                or self._mission is None
+                or self._phase.phase is Phase.PAUSE
+            ):
+                # nothing to fly meanwhile (a hold stays a hold: the refusal changes nothing)
                 self._outstanding = None
                 self._version += 1
             else:
@@ -1248,6 +1253,7 @@ class FlightDirector:
                 t,
                 res.plan_ms,
                 res.build_ms,
+                res.cpu_ms,
             )
         )
         if o.purpose is Purpose.GROUND:

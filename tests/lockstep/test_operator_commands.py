@@ -77,6 +77,29 @@ def test_hold_brakes_to_a_hover_and_resume_goes_on_to_the_goal() -> None:
     assert len(f.run.events_of("mission_resumed")) == 1
 
 
+def test_a_resume_refused_for_a_busy_planner_leaves_the_vehicle_holding() -> None:
+    """The reply is due within 1 s; a plan slower than that refuses the resume ("planner
+    busy"), and a refusal changes nothing: the vehicle stays in its hold until a resume that
+    is answered in time."""
+    f = _tracking()
+    f.run.submit(Hold(command_id=6))
+    assert _reply(f, 6).accepted
+    f.run.run_for(4.0)
+    held = f.plant.true_position_enu_m()
+    f.planner.latency_s = 1.5
+    f.run.submit(Resume(command_id=7))
+    reply = _reply(f, 7)
+    assert not reply.accepted and "planner busy" in reply.reason
+    f.run.run_for(4.0)
+    assert np.linalg.norm(f.plant.true_position_enu_m() - held) < 0.1
+    assert f.run.last is not None and f.run.last.status.state == "hold"
+    f.planner.latency_s = 0.03
+    f.run.submit(Resume(command_id=8))
+    assert _reply(f, 8).accepted
+    f.until_event("mission_completed", 120.0)
+    _on_ground_at(f, (25.0, 25.0), 0.5)
+
+
 def test_land_lands_where_the_vehicle_is() -> None:
     f = _tracking()
     here = f.plant.true_position_enu_m()
