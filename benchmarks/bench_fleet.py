@@ -13,7 +13,8 @@ Per vehicle, from its ``summary.json``: ``loop.step_us`` (the director's step: m
 ``loop.step_cpu_us`` (the CPU time the control thread spent in that step: the step's own cost,
 without the waits for a core that 2N real-time processes on a small machine add),
 ``loop.jitter_us.p99`` (lateness of a tick past its deadline), ``replans[].latency_ms`` (report
-received -> first setpoint on the new plan; threat and deconflict replans). A
+received -> first setpoint on the new plan; threat and deconflict replans), ``plans[].cpu_ms``
+(the planner process's CPU time per plan: what a plan costs, whatever the wait for a core). A
 :class:`~_common.SleepProbe` (a process that only sleeps to 50 Hz deadlines) runs beside each size:
 the jitter the machine itself imposes.
 
@@ -122,6 +123,7 @@ def vehicle_result(folder: Path, vid: str, priority: int) -> dict[str, Any]:
     s = json.loads(path.read_text(encoding="utf-8"))
     loop = s["loop"]
     latencies = [float(r["latency_ms"]) for r in s.get("replans", []) if r.get("latency_ms")]
+    plan_cpu = [float(p["cpu_ms"]) for p in s.get("plans", []) if p.get("cpu_ms")]
     ended = [e for e in s.get("events", []) if e.get("type") == "mission_ended"]
     out: dict[str, Any] = {
         "vehicle": vid,
@@ -137,6 +139,7 @@ def vehicle_result(folder: Path, vid: str, priority: int) -> dict[str, Any]:
         },
         "jitter_p99_ms": loop["jitter_us"]["p99"] / 1e3,
         "latency_ms_samples": latencies,
+        "plan_cpu_ms_median": float(np.median(plan_cpu)) if plan_cpu else math.nan,
     }
     if latencies:
         out["latency_ms"] = stats_ms(latencies).as_dict()
@@ -187,6 +190,7 @@ def _row(size: dict[str, Any], v: dict[str, Any]) -> dict[str, object]:
         "replans": len(v.get("latency_ms_samples", [])),
         "lat_med_ms": lat.get("median_ms", math.nan),
         "lat_p95_ms": lat.get("p95_ms", math.nan),
+        "plan_cpu_ms": v.get("plan_cpu_ms_median", math.nan),
     }
 
 
@@ -198,6 +202,9 @@ def goals(sizes: list[dict[str, Any]]) -> dict[str, Any]:
     base_step = _median_of(alone["vehicles"], "step_ms", "median")
     base_cpu = _median_of(alone["vehicles"], "step_cpu_ms", "median")
     base_lat = _median_of(alone["vehicles"], "latency_ms", "median_ms")
+    base_plan_cpu = float(
+        np.median([v.get("plan_cpu_ms_median", math.nan) for v in alone["vehicles"]])
+    )
     out: dict[str, Any] = {
         "alone_step_med_ms": base_step,
         "alone_step_cpu_med_ms": base_cpu,
@@ -209,6 +216,7 @@ def goals(sizes: list[dict[str, Any]]) -> dict[str, Any]:
         steps = [v["step_ms"]["median"] for v in s["vehicles"] if "step_ms" in v]
         cpus = [v["step_cpu_ms"]["median"] for v in s["vehicles"] if "step_cpu_ms" in v]
         lats = [v["latency_ms"]["median_ms"] for v in s["vehicles"] if "latency_ms" in v]
+        plan_cpus = [v.get("plan_cpu_ms_median", math.nan) for v in s["vehicles"]]
         step_ratio = max(steps) / base_step if steps else math.nan
         cpu_ratio = max(cpus) / base_cpu if cpus else math.nan
         lat_ratio = max(lats) / base_lat if lats else math.nan
@@ -216,6 +224,7 @@ def goals(sizes: list[dict[str, Any]]) -> dict[str, Any]:
             "worst_step_over_alone": step_ratio,
             "worst_step_cpu_over_alone": cpu_ratio,
             "worst_latency_over_alone": lat_ratio,
+            "worst_plan_cpu_over_alone": float(np.nanmax(plan_cpus)) / base_plan_cpu,
             "all_completed": all(v["completed"] for v in s["vehicles"]),
             "met": bool(step_ratio <= 2.0 and lat_ratio <= 2.0),
         }
@@ -247,7 +256,9 @@ def main(argv: list[str] | None = None) -> int:
             print(
                 f"{key}: worst step {g['worst_step_over_alone']:.2f}x alone (its CPU time "
                 f"{g['worst_step_cpu_over_alone']:.2f}x), worst replan latency "
-                f"{g['worst_latency_over_alone']:.2f}x alone, all completed {g['all_completed']}, "
+                f"{g['worst_latency_over_alone']:.2f}x alone (the planner's CPU per plan "
+                f"{g['worst_plan_cpu_over_alone']:.2f}x), "
+                f"all completed {g['all_completed']}, "
                 f"goal (<= 2x) {'met' if g['met'] else 'MISSED'}"
             )
     walls = ", ".join(f"N={s['n']} {s['wall_s']:.0f} s" for s in sizes)

@@ -18,6 +18,7 @@ from __future__ import annotations
 import contextlib
 import multiprocessing as mp
 import time
+from dataclasses import replace
 from multiprocessing.connection import Connection
 from typing import Any
 
@@ -53,7 +54,9 @@ def _worker_main(
             return
         if req is None:
             return
-        conn.send(solve_request(routes, req, time.perf_counter))
+        cpu0 = time.process_time()
+        res = solve_request(routes, req, time.perf_counter)
+        conn.send(replace(res, cpu_ms=(time.process_time() - cpu0) * 1e3))
 
 
 class PlannerWorker:

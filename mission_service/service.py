@@ -868,6 +868,7 @@ class MissionService:
             "t": round(plan.t_s, 3),
             "plan_ms": plan.plan_ms,
             "build_ms": plan.build_ms,
+            "cpu_ms": plan.cpu_ms,
         }
         if self.setup.geo is not None:
             doc["waypoints_wgs84"] = self.setup.geo.waypoints_wgs84(plan.waypoints_m)

@@ -177,6 +177,8 @@ class PlanAdopted:
     t_s: float
     plan_ms: float
     build_ms: float
+    cpu_ms: float
+    """The planner process's CPU time for it (0: not measured)."""
 
 
 @dataclass(frozen=True, eq=False)

@@ -60,8 +60,9 @@ class PlanRequest:
 class PlanResult:
     """The answer to one request: a path and its reference, or why there is none.
 
-    ``plan_ms`` and ``build_ms`` are the search and the reference build, as measured by whoever
-    ran them (the director uses them for its lead and its watchdog).
+    ``plan_ms`` and ``build_ms`` are the search and the reference build in wall time, as
+    measured by whoever ran them; ``cpu_ms`` the CPU time the planner process spent on both (0:
+    not measured), which a machine short of cores does not inflate.
     """
 
     request: PlanRequest
@@ -70,6 +71,7 @@ class PlanResult:
     error: str | None
     plan_ms: float
     build_ms: float
+    cpu_ms: float = 0.0
 
 
 class RouteCache:
