@@ -76,7 +76,11 @@ def test_raising_and_overrunning_steps_are_counted_and_the_loop_goes_on() -> Non
     # Every tick that did not raise sent one SET_ATTITUDE_TARGET (rates and thrust, type 128).
     assert len(link.sent) == director.calls - 3
     assert all(m.get_type() == "SET_ATTITUDE_TARGET" and m.type_mask == 128 for m in link.sent)
-    # After the overrun the schedule was re-based: no burst of ticks to catch up.
-    t = [tick.t_s for tick in director.ticks]
-    after = np.diff(t[20:30])
-    assert after.min() > 0.5 * PERIOD_S
+    # After the overrun the schedule was re-based: no burst of ticks to catch up. Tick 20
+    # slept 5 periods; catching up would run those 5 at once and then the regular ones (about
+    # 10 ticks in the 5 periods after it), re-basing runs about 5 there (a late tick's neighbour
+    # may come early, so spacings alone cannot tell the two apart).
+    t = np.array([tick.t_s for tick in director.ticks])
+    resumed = t[20]  # tick 21 (index 20) starts after the slow step
+    in_window = int(np.count_nonzero((t >= resumed) & (t < resumed + 5 * PERIOD_S)))
+    assert in_window <= 7, np.diff(t[18:32])
