@@ -24,7 +24,7 @@ lint: $(STAMP)
 	$(BIN)/mypy
 
 test: lint
-	$(BIN)/pytest -q -n 4 --dist worksteal
+	$(BIN)/pytest -q -n 4 --dist load --maxschedchunk 2
 
 test-fast: lint
 	$(BIN)/pytest -q -m "not slow"

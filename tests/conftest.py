@@ -1,6 +1,7 @@
 """Suite-wide collection order: the ``slow`` tests (real-time flights over UDP and Zenoh, long
-fuzz and oracle runs) start first, so that under ``pytest -n`` the many short tests fill the
-workers around them instead of one long flight starting last and ending the run alone."""
+fuzz and oracle runs) start first, so that under ``pytest -n 4 --dist load --maxschedchunk 2``
+(the Makefile's) they spread over every worker at once and the many short tests fill the
+workers around them, instead of one long flight starting last and ending the run alone."""
 
 from __future__ import annotations
 
