@@ -150,6 +150,10 @@ the flight log measures one point per tick)."""
 BLEND_MIN_S = 0.2
 BLEND_GROWTH = 1.15
 BLEND_TRIES = 40
+BLEND_SLACK = 1.1
+"""When no blend keeps the reference's limits, the shortest within this factor of them (in the
+time-scaling ratio: 21 % more acceleration, 33 % more jerk; still under half the vehicle's
+bounds at the default ``authority`` 0.4) is taken."""
 TINY = 1e-12
 _POWERS = np.arange(6.0)
 
@@ -867,9 +871,10 @@ def _blend(
     """The pieces ``power`` (knot spacing ``h``, per-piece ``extremes``) with the replan blend
     added, and its duration ``T_b``: the shortest of ``BLEND_MIN_S * BLEND_GROWTH^k`` (rounded
     up to the knots) whose sum with the base keeps the limits, checked exactly on the folded
-    pieces (``e`` re-expanded about each knot): up from the first candidate that can keep them
-    (its correction alone exceeds them by no more than the base's largest values over the same
-    span) in growing steps, then by bisection (the longer the blend, the gentler)."""
+    pieces (``e`` re-expanded about each knot), one after the other from the first candidate
+    that can keep them (its correction alone exceeds them by no more than the base's largest
+    values over the same span). When none does, the shortest within ``BLEND_SLACK`` of them,
+    else the one that exceeds them least."""
     p0, v0, a0 = (np.asarray(x, dtype=np.float64).reshape(3) for x in initial)
     e0, ev0, ea0 = p0 - power[0, 0], v0 - power[0, 1], a0 - 2.0 * power[0, 2]
     pieces_count = power.shape[0]
@@ -896,29 +901,31 @@ def _blend(
         & (corr[:, 1, 2] >= a_lo - hi[:, 2])
         & (corr[:, 2] <= jerk + j_base).all(axis=1)
     )
-    last = counts.size - 1
 
-    def folded(k: int) -> tuple[bool, FloatArray]:
+    def ratio(k: int) -> tuple[float, FloatArray]:
         n = int(counts[k])
         trial = power[:n] + _shifted(coeffs[k], np.arange(n, dtype=np.float64) * h)
-        return bool(_extreme_ratio(_piece_extremes(trial, h), limits).max() <= allowed), trial
+        return float(_extreme_ratio(_piece_extremes(trial, h), limits).max()), trial
 
-    # from the first candidate that can work: up in growing steps, then bisect the last gap
-    k = int(np.argmax(possible)) if possible.any() else last
-    low, step = k - 1, 1
-    while True:
-        ok, blended = folded(k)
-        if ok or k == last:
+    # Candidates in order of length from the first that can keep the limits; the first within
+    # them is taken, or one within BLEND_SLACK of them that is at most half as long (the ratio
+    # is not monotone in the length, and a long blend, gentle in acceleration, carries the
+    # velocity error for tens of seconds: metres off the path and through the floor; seen:
+    # 46.6 s and 85 m below the ground). None within the slack: the one that exceeds it least.
+    first = int(np.argmax(possible)) if possible.any() else 0
+    ratios: dict[int, float] = {}
+    high = -1
+    for k in range(first, counts.size):
+        ratios[k] = ratio(k)[0]
+        if ratios[k] <= allowed:
+            high = k
             break
-        low, k, step = k, min(k + step, last), 2 * step
-    high = k
-    while ok and high - low > 1:
-        mid = (low + high) // 2
-        mid_ok, trial = folded(mid)
-        if mid_ok:
-            high, blended = mid, trial
-        else:
-            low = mid
+    near = [k for k in sorted(ratios) if ratios[k] <= allowed * BLEND_SLACK]
+    if near and (high < 0 or counts[near[0]] * 2 <= counts[high]):
+        high = near[0]
+    elif high < 0:
+        high = min(ratios, key=ratios.__getitem__)
+    blended = ratio(high)[1]
     n_blend = int(counts[high])
     power = power.copy()
     power[:n_blend] = blended

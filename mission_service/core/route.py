@@ -23,7 +23,9 @@ With either planner, a replan whose initial velocity turns away from the new pat
 more than ``TURN_DEG`` (a sharp turn or a reversal) has its reference built on the path with a
 stop stub in front, ``[p0, p0 + v0 / |v0| d, path...]`` with ``d = |v0| (|v0| / (2 a) + T1)``
 (``a`` the reference's horizontal acceleration, ``T1 = 2 a / j_t`` the first box of its
-S-curve): the timing law then slows down along the vehicle's own heading and turns onto the
+S-curve), lengthened by what an acceleration ``a0`` along the heading adds before it is taken
+out at ``j_t`` (``|v0| t + a0 t^2 / 2 - j_t t^3 / 6``, ``t = a0 / j_t``, and the speed it
+gains, ``a0^2 / 2 j_t``): the timing law then slows down along the vehicle's own heading and turns onto the
 path, where the replan blend alone (a quintic from the vehicle's state onto a curve that starts
 with the vehicle's speed along it, none in a reversal) takes seconds and cuts the corners of the
 new path, through buildings and zones and below the floor. Measured offline (``simulate``, ideal
@@ -123,8 +125,14 @@ def _with_stop_stub(
     if float(v0 @ heading) >= speed * np.cos(np.deg2rad(TURN_DEG)):
         return path
     a = limits.ref_acc_xy_m_s2
-    t1 = 2.0 * a / (J_TANGENT_SHARE * limits.ref_jerk_m_s3)
-    reach = speed * (speed / (2.0 * a) + t1)
+    j = J_TANGENT_SHARE * limits.ref_jerk_m_s3
+    t1 = 2.0 * a / j
+    # an acceleration along the heading is first taken out at the jerk j: it goes on speeding
+    # up meanwhile (to v + a0^2 / 2j), over v t + a0 t^2 / 2 - j t^3 / 6 with t = a0 / j
+    a0 = max(float(np.asarray(initial[2], dtype=np.float64).reshape(3)[:2] @ v0) / speed, 0.0)
+    t_a = a0 / j
+    peak = speed + a0 * a0 / (2.0 * j)
+    reach = speed * t_a + a0 * t_a**2 / 2.0 - j * t_a**3 / 6.0 + peak * (peak / (2.0 * a) + t1)
     tip = np.array([*(p0[:2] + v0 / speed * reach), p0[2]])
     return PlannedPath(
         path.planner,

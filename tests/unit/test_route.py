@@ -134,3 +134,45 @@ def test_solve_request_answers_a_visibility_replan_from_the_vehicle() -> None:
     assert res.error is None and res.path is not None and res.trajectory is not None
     np.testing.assert_allclose(res.path.waypoints_m[0, :2], initial[0][:2])
     _check_among_buildings(_samples(res.trajectory))
+
+
+def test_a_replan_from_any_flown_state_stays_over_the_terrain_and_above_the_ground() -> None:
+    """Replans on the bundled terrain from random states a reference of the mission can be in:
+    anywhere over the terrain 1.5-4 m up, any heading at up to the mission's speed, the
+    reference's own accelerations, to a random goal. Each new reference stays over the terrain,
+    never more than 0.5 m below the ground (the director refuses such a plan), and takes no
+    longer than stopping, turning and flying the straight line twice over. Oracle: the terrain's
+    own heights and extent. (Before: 16 of these 80 went off the terrain or under it, most in a
+    46.6 s blend, one 40 m below the ground.)"""
+    from mission_service.config import load_config
+    from mission_service.mission_setup import load_mission
+
+    setup = load_mission(load_config(REPO / "configs" / "default.toml"))
+    terrain, limits = setup.terrain, setup.route.limits
+    routes = RouteCache(terrain, setup.route)
+    xmin, xmax, ymin, ymax = terrain.extent_m
+    a_lo, a_hi = limits.ref_acc_z_m_s2
+    rng = np.random.default_rng(7)
+    speed = 3.0
+    for _ in range(80):
+        p = np.array([rng.uniform(8.0, 42.0), rng.uniform(8.0, 42.0), 0.0])
+        p[2] = float(terrain.height_at(p[0], p[1])) + rng.uniform(1.5, 4.0)
+        heading = rng.uniform(0.0, 2.0 * math.pi)
+        v_xy = rng.uniform(0.0, speed) * np.array([math.cos(heading), math.sin(heading)])
+        v = np.array([*v_xy, rng.uniform(-1.0, 1.0)])
+        a = np.array([*rng.uniform(-1.0, 1.0, 2) * limits.ref_acc_xy_m_s2, rng.uniform(a_lo, a_hi)])
+        goal = (float(rng.uniform(5.0, 45.0)), float(rng.uniform(5.0, 45.0)))
+        req = PlanRequest(
+            1, "goal", None, (float(p[0]), float(p[1])), goal, (), 10.0, (p, v, a), 10.0,
+            setup.route.alpha, speed,
+        )  # fmt: skip
+        tr = solve_request(routes, req).trajectory
+        assert tr is not None
+        q = _samples(tr)
+        assert (q[:, 0] >= xmin - 0.5).all() and (q[:, 0] <= xmax + 0.5).all(), (p, v, a, goal)
+        assert (q[:, 1] >= ymin - 0.5).all() and (q[:, 1] <= ymax + 0.5).all(), (p, v, a, goal)
+        ground = np.asarray(terrain.height_at(q[:, 0], q[:, 1]))
+        assert float((q[:, 2] - ground).min()) >= -0.5, (p, v, a, goal)
+        straight = math.hypot(goal[0] - p[0], goal[1] - p[1])
+        stop_s = float(np.hypot(*v_xy)) / limits.ref_acc_xy_m_s2
+        assert tr.duration_s <= 2.0 * (2.0 * stop_s + straight / speed) + 10.0, (p, v, a, goal)
