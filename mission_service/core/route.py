@@ -25,8 +25,8 @@ stop stub in front, ``[p0, p0 + v0 / |v0| d, path...]`` with ``d = |v0| (|v0| / 
 (``a`` the reference's horizontal acceleration, ``T1 = 2 a / j_t`` the first box of its
 S-curve), lengthened by what an acceleration ``a0`` along the heading adds before it is taken
 out at ``j_t`` (``|v0| t + a0 t^2 / 2 - j_t t^3 / 6``, ``t = a0 / j_t``, and the speed it
-gains, ``a0^2 / 2 j_t``): the timing law then slows down along the vehicle's own heading and turns onto the
-path, where the replan blend alone (a quintic from the vehicle's state onto a curve that starts
+gains, ``a0^2 / 2 j_t``): the timing law then slows down along the vehicle's own heading and
+turns onto the path, where the replan blend alone (a quintic from the vehicle's state onto a curve that starts
 with the vehicle's speed along it, none in a reversal) takes seconds and cuts the corners of the
 new path, through buildings and zones and below the floor. Measured offline (``simulate``, ideal
 model): the 10 m threat of the urban arena, a reversal, 12.4 m of tracking error and 186 floor
