@@ -19,19 +19,19 @@ With the visibility planner (thesis ch. 5) the route flies among cuboid building
   under it (or the ground): a node of its own
   (:meth:`~mission_service.core.visibility.VisibilityPlanner.graph`).
 
-With either planner, a replan whose initial velocity turns away from the new path's heading by
-more than ``TURN_DEG`` (a sharp turn or a reversal) has its reference built on the path with a
-stop stub in front, ``[p0, p0 + v0 / |v0| d, path...]`` with ``d = |v0| (|v0| / (2 a) + T1)``
-(``a`` the reference's horizontal acceleration, ``T1 = 2 a / j_t`` the first box of its
-S-curve), lengthened by what an acceleration ``a0`` along the heading adds before it is taken
-out at ``j_t`` (``|v0| t + a0 t^2 / 2 - j_t t^3 / 6``, ``t = a0 / j_t``, and the speed it
-gains, ``a0^2 / 2 j_t``): the timing law then slows down along the vehicle's own heading and
-turns onto the path, where the replan blend alone (a quintic from the vehicle's state onto a curve that starts
-with the vehicle's speed along it, none in a reversal) takes seconds and cuts the corners of the
-new path, through buildings and zones and below the floor. Measured offline (``simulate``, ideal
-model): the 10 m threat of the urban arena, a reversal, 12.4 m of tracking error and 186 floor
-violations without the stub, 0.07 m and none with it; the 10 m threat of the bundled mission, a
-61 degree turn, 0.45 m (the reference below the floor during the blend) and 0.08 m.
+With either planner, a replan whose initial velocity turns away from the new path's heading by more
+than ``TURN_DEG`` (a sharp turn or a reversal) has its reference built on the path with a stop stub
+in front, ``[p0, p0 + v0 / |v0| d, path...]`` with ``d = |v0| (|v0| / (2 a) + T1)`` (``a`` the
+reference's horizontal acceleration, ``T1 = 2 a / j_t`` the first box of its S-curve), lengthened by
+what an acceleration ``a0`` along the heading adds before it is taken out at ``j_t`` (``|v0| t + a0
+t^2 / 2 - j_t t^3 / 6``, ``t = a0 / j_t``, and the speed it gains, ``a0^2 / 2 j_t``): the timing law
+then slows down along the vehicle's own heading and turns onto the path, where the replan blend
+alone (a quintic from the vehicle's state onto a curve that starts with the vehicle's speed along
+it, none in a reversal) takes seconds and cuts the corners of the new path, through buildings and
+zones and below the floor. Measured offline (``simulate``, ideal model): the 10 m threat of the
+urban arena, a reversal, 12.4 m of tracking error and 186 floor violations without the stub, 0.07 m
+and none with it; the 10 m threat of the bundled mission, a 61 degree turn, 0.45 m (the reference
+below the floor during the blend) and 0.08 m.
 """
 
 from __future__ import annotations
