@@ -48,8 +48,10 @@ VEHICLE = "uav7"
 STATUS = {"phase": "track", "replans": 2, "position": [1.0, 2.0, 3.0]}
 
 
-def _matched_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
-    pub = session.declare_publisher(key)
+def _matched_publisher(
+    session: zenoh.Session, key: str, congestion: zenoh.CongestionControl | None = None
+) -> zenoh.Publisher:
+    pub = session.declare_publisher(key, congestion_control=congestion)
 
     def matching() -> bool:
         status: Any = pub.matching_status  # the stub says bool; it is a MatchingStatus
@@ -273,7 +275,7 @@ def test_threat_put_and_delete_arrive_with_their_kind(bus: ZenohBus, peer: zenoh
 
 def test_huge_payload_is_cut_before_the_inbox(bus: ZenohBus, peer: zenoh.Session) -> None:
     key = f"{PREFIX}/threats/big"
-    _matched_publisher(peer, key).put(b"x" * 1_000_000)
+    _matched_publisher(peer, key, zenoh.CongestionControl.BLOCK).put(b"x" * 1_000_000)
     got = _Drainer(bus).until(key)
     assert len(got.payload) == MAX_PAYLOAD_BYTES + 1  # still detectably too large
 
@@ -302,7 +304,9 @@ def test_a_2_mib_put_is_refused_where_zenohs_default_takes_it(
             f"{PREFIX}/threats/**", lambda s: control_got.append(len(s.payload.to_bytes()))
         )
         key = f"{PREFIX}/threats/huge"
-        pub = _matched_publisher(sender, key)
+        # blocking, not zenoh's default drop: on a loaded machine the 2 MiB's fragments could
+        # otherwise be dropped on a full queue and the control would never see them (seen once)
+        pub = _matched_publisher(sender, key, zenoh.CongestionControl.BLOCK)
 
         def control_subscribed() -> bool:  # a probe reaches the control's subscriber
             sender.put(f"{PREFIX}/threats/probe", b"{}")
