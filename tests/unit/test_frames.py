@@ -74,10 +74,9 @@ def test_constant_frame_quaternions_are_the_vector_maps() -> None:
     np.testing.assert_allclose(_scipy(frames.Q_FLU_FRD).apply(v), frames.frd_to_flu(v), atol=1e-15)
 
 
-def test_attitude_rotates_the_same_physical_vector_in_both_frame_pairs() -> None:
-    """v_ENU = q_ENU_FLU v_FLU  <=>  enu_to_ned(v_ENU) = q_NED_FRD flu_to_frd(v_FLU)."""
-    q_enu_flu = _random_quats(300)
-    v_flu = np.random.default_rng(RNG_SEED + 1).normal(size=(300, 3))
+def _check_rotates_alike(q_enu_flu: FloatArray, v_flu: FloatArray) -> FloatArray:
+    """``q_NED_FRD`` of ``q_ENU_FLU`` (batch or one) rotates ``v`` as scipy says, and converts
+    back; returns it."""
     q_ned_frd = frames.quat_enu_flu_to_ned_frd(q_enu_flu)
     np.testing.assert_allclose(
         _scipy(q_ned_frd).apply(frames.flu_to_frd(v_flu)),
@@ -85,16 +84,18 @@ def test_attitude_rotates_the_same_physical_vector_in_both_frame_pairs() -> None
         atol=1e-12,
     )
     np.testing.assert_allclose(frames.quat_ned_frd_to_enu_flu(q_ned_frd), q_enu_flu, atol=1e-12)
+    return q_ned_frd
+
+
+def test_attitude_rotates_the_same_physical_vector_in_both_frame_pairs() -> None:
+    """v_ENU = q_ENU_FLU v_FLU  <=>  enu_to_ned(v_ENU) = q_NED_FRD flu_to_frd(v_FLU)."""
+    q_enu_flu = _random_quats(300)
+    v_flu = np.random.default_rng(RNG_SEED + 1).normal(size=(300, 3))
+    q_ned_frd = _check_rotates_alike(q_enu_flu, v_flu)
     q_back = frames.quat_enu_flu_to_ned_frd(frames.quat_ned_frd_to_enu_flu(q_ned_frd))
     np.testing.assert_allclose(q_back, q_ned_frd, atol=1e-12)
     for q, v in zip(q_enu_flu[:20], v_flu[:20], strict=True):  # one attitude, as the loop has
-        q_one = frames.quat_enu_flu_to_ned_frd(q)
-        np.testing.assert_allclose(
-            _scipy(q_one).apply(frames.flu_to_frd(v)),
-            frames.enu_to_ned(_scipy(q).apply(v)),
-            atol=1e-12,
-        )
-        np.testing.assert_allclose(frames.quat_ned_frd_to_enu_flu(q_one), q, atol=1e-12)
+        _check_rotates_alike(q, v)
 
 
 @pytest.mark.parametrize(
