@@ -39,8 +39,9 @@ Moving threats (``ZoneChange.moving``) and the peers this vehicle gives way to
 whenever the reference changes, a track changes, and every ``TRACK_CHECK_S`` otherwise, the
 reference is checked against them; a conflict is answered by a timing change along the path
 (``deconflict`` event, ``answer`` = ``wait``, ``slow`` or ``hurry``), else a replan around the
-region the tracks sweep (``answer="replan"``), else a hold (``answer="hold"``); a hover that a
-track would reach is left by a planned path (``answer="evade"``).
+region the tracks sweep (``answer="replan"``), else a hold (``answer="hold"``); a hover or a
+take-off's climb that a track would reach is left by a planned path (``answer="evade"``), which
+ends the take-off.
 """
 
 from __future__ import annotations
