@@ -41,6 +41,11 @@ def _check_flight_envelope(rows: list[LogRow], terrain: Terrain, f: Flight) -> N
     mpc = f.service.setup.mpc
     assert max(max(abs(r.jx), abs(r.jy), abs(r.jz)) for r in rows) <= mpc.jerk_max_m_s3 + 1e-6
     assert max(max(abs(r.ax), abs(r.ay)) for r in rows) <= mpc.acc_xy_max_m_s2 + 1e-6
+    # the z box of eq. 3.6, [acc_z_min, acc_z_max] from the thrust bounds (eq. 3.2)
+    assert all(mpc.acc_z_min_m_s2 - 1e-6 <= r.az <= mpc.acc_z_max_m_s2 + 1e-6 for r in rows), (
+        min(r.az for r in rows),
+        max(r.az for r in rows),
+    )
     assert all(0.0 <= r.thrust <= 1.0 for r in rows)
 
 
