@@ -11,6 +11,7 @@ import json
 import math
 import signal
 import socket
+import struct
 import subprocess
 import sys
 import time
@@ -27,6 +28,9 @@ from tests.flight_harness import (
     flight_config,
     stub_command,
 )
+
+SO_TIMESTAMPNS = 35
+"""Linux's socket option for the arrival time of each datagram (not in Python's socket module)."""
 
 pytestmark = pytest.mark.slow
 SHORT = {"start": [5.0, 5.0], "goal": [15.0, 15.0]}
@@ -190,6 +194,9 @@ def test_systemd_hears_ready_and_watchdog_pings_that_stop_when_the_loop_stalls(
     listener = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     listener.bind(str(sock_path))
     listener.settimeout(0.05)
+    # the kernel's arrival time of each datagram (Linux SO_TIMESTAMPNS), not when this thread
+    # got round to reading it: on a loaded machine the reader, not the service, runs late
+    listener.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
     stall = {"on": False}
 
     class Stalling(FlightController):
@@ -207,26 +214,29 @@ def test_systemd_hears_ready_and_watchdog_pings_that_stop_when_the_loop_stalls(
     heard: list[tuple[float, str]] = []
 
     def listen(until_s: float) -> None:
-        while time.monotonic() < until_s:
+        while time.time() < until_s:
             try:
-                heard.append((time.monotonic(), listener.recv(256).decode()))
+                data, ancillary, _, _ = listener.recvmsg(256, socket.CMSG_SPACE(16))
             except TimeoutError:
                 continue
+            ((_, _, stamp),) = ancillary
+            sec, nsec = struct.unpack("qq", stamp[:16])
+            heard.append((sec + nsec * 1e-9, data.decode()))
 
     env = {"NOTIFY_SOCKET": str(sock_path), "WATCHDOG_USEC": "400000"}
     try:
         with flight(tmp_path, mission=SHORT, controller_factory=factory, environ=env) as f:
-            deadline = time.monotonic() + 60.0
+            deadline = time.time() + 60.0
             while not any(m == "READY=1" for _, m in heard):
-                assert time.monotonic() < deadline, "no READY=1"
-                listen(time.monotonic() + 0.2)
+                assert time.time() < deadline, "no READY=1"
+                listen(time.time() + 0.2)
             f.wait_until("tracking", lambda: _state(f) == "track", 60.0)
-            t0 = time.monotonic()
+            t0 = time.time()
             listen(t0 + 2.0)
             pings = [t for t, m in heard if m == "WATCHDOG=1" and t >= t0]
             assert len(pings) >= 8 and max(b - a for a, b in itertools.pairwise(pings)) < 0.3
             stall["on"] = True
-            t1 = time.monotonic()
+            t1 = time.time()
             listen(t1 + 1.5)
             stalled = [t for t, m in heard if m == "WATCHDOG=1" and t > t1 + 0.6]
             assert stalled == [], "the watchdog was fed while the control loop was stuck"
