@@ -913,19 +913,19 @@ def _blend(
     # velocity error for tens of seconds: metres off the path and through the floor; seen:
     # 46.6 s and 85 m below the ground). None within the slack: the one that exceeds it least.
     first = int(np.argmax(possible)) if possible.any() else 0
-    ratios: dict[int, float] = {}
+    tried: dict[int, tuple[float, FloatArray]] = {}
     high = -1
     for k in range(first, counts.size):
-        ratios[k] = ratio(k)[0]
-        if ratios[k] <= allowed:
+        tried[k] = ratio(k)
+        if tried[k][0] <= allowed:
             high = k
             break
-    near = [k for k in sorted(ratios) if ratios[k] <= allowed * BLEND_SLACK]
+    near = [k for k in sorted(tried) if tried[k][0] <= allowed * BLEND_SLACK]
     if near and (high < 0 or counts[near[0]] * 2 <= counts[high]):
         high = near[0]
     elif high < 0:
-        high = min(ratios, key=ratios.__getitem__)
-    blended = ratio(high)[1]
+        high = min(tried, key=lambda k: tried[k][0])
+    blended = tried[high][1]
     n_blend = int(counts[high])
     power = power.copy()
     power[:n_blend] = blended

@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field, fields
+from typing import TypeVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -22,6 +23,7 @@ from numpy.typing import ArrayLike, NDArray
 from mission_service.errors import InputError
 from mission_service.types import Block, FloatArray, GeoReference
 
+_F = TypeVar("_F", float, FloatArray)
 SURFACE_CHUNK = 1 << 20
 """Point-block pairs a :class:`Surface` tests per vectorised batch (bounds the temporaries)."""
 
@@ -146,8 +148,7 @@ class Terrain:
         h10 = h[iy0, ix0 + 1]
         h01 = h[iy0 + 1, ix0]
         h11 = h[iy0 + 1, ix0 + 1]
-        out = (1 - u) * (1 - v) * h00 + u * (1 - v) * h10 + (1 - u) * v * h01 + u * v * h11
-        return np.asarray(out, dtype=np.float64)
+        return np.asarray(_bilinear(u, v, h00, h10, h01, h11), dtype=np.float64)
 
     def _height_one(self, x: float, y: float) -> float:
         """:meth:`height_at` of one finite point, in Python floats (a tenth of the array path's
@@ -160,7 +161,7 @@ class Terrain:
         h = self._filled_m
         h00, h10 = float(h[iy0, ix0]), float(h[iy0, ix0 + 1])
         h01, h11 = float(h[iy0 + 1, ix0]), float(h[iy0 + 1, ix0 + 1])
-        return (1 - u) * (1 - v) * h00 + u * (1 - v) * h10 + (1 - u) * v * h01 + u * v * h11
+        return _bilinear(u, v, h00, h10, h01, h11)
 
     def max_height_within(self, x_m: ArrayLike, y_m: ArrayLike, radius_m: float) -> FloatArray:
         """Exact max of the bilinear height over the squares ``|x' - x| <= r, |y' - y| <= r``.
@@ -235,6 +236,11 @@ class Surface(Terrain):
             tops = np.where(meets, box[:, 4], -np.inf).max(axis=1)
             out[lo : lo + step] = np.maximum(out[lo : lo + step], tops)
         return out.reshape(shape)
+
+
+def _bilinear(u: _F, v: _F, h00: _F, h10: _F, h01: _F, h11: _F) -> _F:
+    """``(1-u)(1-v) h00 + u(1-v) h10 + (1-u) v h01 + u v h11`` (floats or arrays)."""
+    return (1 - u) * (1 - v) * h00 + u * (1 - v) * h10 + (1 - u) * v * h01 + u * v * h11
 
 
 def _corner_candidates(c: FloatArray, r: float, origin: float, step: float) -> list[FloatArray]:
